@@ -1,0 +1,12 @@
+"""sb3_dcrl: offline reinforcement learning with dataset constraints for Stable-Baselines3."""
+
+import os
+
+from sb3_dcrl.envs import register_envs
+
+with open(os.path.join(os.path.dirname(__file__), "version.txt")) as _file:
+    __version__ = _file.read().strip()
+
+register_envs()
+
+__all__ = ["__version__"]
