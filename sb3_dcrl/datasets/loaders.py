@@ -179,7 +179,8 @@ def save_npz(dataset: OfflineDataset, path: str | os.PathLike, overwrite: bool =
     _check_writable(path, overwrite)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
     try:
-        np.savez(tmp, **dataset.to_dict(), metadata=np.array(json.dumps(_jsonable(dataset.metadata))))
+        arrays: dict[str, Any] = {**dataset.to_dict(), "metadata": np.array(json.dumps(_jsonable(dataset.metadata)))}
+        np.savez(tmp, **arrays)
         os.replace(tmp, path)
     finally:
         if tmp.exists():

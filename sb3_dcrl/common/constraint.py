@@ -1,0 +1,292 @@
+"""The dataset constraint: keys, exact nearest-neighbour distance and the violation cost h (DESIGN.md §3, §4).
+
+Key of a pair: ``k(s, a) = [beta * s_hat, a]`` with ``s_hat`` the state normalised by the dataset
+mean and std (std floored at 1e-3) and ``a`` the action in SB3's ``[-1, 1]`` box. The
+point-to-set distance ``d(s, a) = min_i ||k(s, a) - k_i||_2`` over the dataset keys is computed
+**exactly** with a KD-tree (pykdtree). The cost is ``h = min(d, d_max) - epsilon`` (value form)
+or ``h = 1[d > epsilon]`` (binary form): ``h > 0`` is a violation (out of distribution).
+
+The training step queries pairs whose state is a dataset state ``s_i`` (the batch states and,
+inside an episode, the next states). For those the dataset's own pair ``(s_i, a_i)`` gives a free
+upper bound, ``d(s_i, a) <= ||a - a_i||`` (the state parts cancel); its trajectory neighbours give
+more candidates. The KD-tree then only has to look for keys closer than that bound, which prunes
+most of the search; the result is exact (see :meth:`DatasetConstraint.distance_at_indices`).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from pykdtree.kdtree import KDTree
+
+from sb3_dcrl.datasets.offline import OfflineDataset
+
+CostKind = Literal["value", "binary"]
+
+#: Floor of the state standard deviation used for normalisation (DESIGN.md §3).
+STD_FLOOR = 1e-3
+
+
+class DatasetConstraint:
+    """Exact nearest-neighbour distance of ``(beta * s_hat, a)`` pairs to a dataset, and the cost ``h``.
+
+    All public methods take observations and actions in the **environment's units** (the units of
+    the dataset); actions are rescaled to ``[-1, 1]`` internally when ``action_space`` is given.
+    Methods whose name ends in ``_scaled`` take actions already in ``[-1, 1]``.
+
+    :param dataset: the offline dataset whose pairs define the support
+    :param beta: weight of the state part of the key (``beta > 0``; 2.0 is the usual value)
+    :param normalize_states: normalise states with the dataset mean and std (std floored at 1e-3)
+    :param action_space: the environment's action space, used to rescale actions to ``[-1, 1]``;
+        ``None`` means the actions already are in the key's units
+    :param epsilon: tolerance of the cost; ``None`` calibrates it as the ``epsilon_percentile``-th
+        percentile of the leave-one-out nearest-neighbour distances of dataset keys
+    :param epsilon_percentile: percentile used by the calibration (default 90)
+    :param d_max: distances are clipped at ``d_max`` in the value form of the cost; ``None`` uses the
+        diameter of the action box, ``2 * sqrt(action_dim)``, which no pair at a dataset state exceeds
+    :param neighbour_window: dataset pairs ``i - w .. i + w`` of the same episode are used as candidates
+        (upper bounds) for a query at dataset state ``i``; 0 uses only the pair itself
+    :param calibration_samples: number of dataset keys used for the epsilon calibration
+    :param seed: seed of the calibration's subsample
+    :param leafsize: leaf size of the KD-tree
+    """
+
+    def __init__(
+        self,
+        dataset: OfflineDataset,
+        beta: float = 2.0,
+        normalize_states: bool = True,
+        action_space: spaces.Box | None = None,
+        epsilon: float | None = None,
+        epsilon_percentile: float = 90.0,
+        d_max: float | None = None,
+        neighbour_window: int = 2,
+        calibration_samples: int = 20_000,
+        seed: int | None = 0,
+        leafsize: int = 16,
+    ) -> None:
+        if not beta > 0:
+            raise ValueError(f"beta must be > 0, got {beta}.")
+        if not 0.0 < epsilon_percentile <= 100.0:
+            raise ValueError(f"epsilon_percentile must be in (0, 100], got {epsilon_percentile}.")
+        if epsilon is not None and not np.isfinite(epsilon):
+            raise ValueError(f"epsilon must be finite, got {epsilon}.")
+        if neighbour_window < 0:
+            raise ValueError(f"neighbour_window must be >= 0, got {neighbour_window}.")
+        self.beta = float(beta)
+        self.normalize_states = normalize_states
+        self.action_space = action_space
+        self.obs_dim = dataset.obs_dim
+        self.action_dim = dataset.action_dim
+        if action_space is not None and int(np.prod(action_space.shape)) != self.action_dim:
+            raise ValueError(
+                f"action_space has dimension {int(np.prod(action_space.shape))}, the dataset's actions {self.action_dim}."
+            )
+
+        if normalize_states:
+            self.obs_mean = dataset.observations.mean(axis=0, dtype=np.float64).astype(np.float32)
+            std = dataset.observations.std(axis=0, dtype=np.float64).astype(np.float32)
+            self.obs_std = np.maximum(std, STD_FLOOR).astype(np.float32)
+        else:
+            self.obs_mean = np.zeros(self.obs_dim, dtype=np.float32)
+            self.obs_std = np.ones(self.obs_dim, dtype=np.float32)
+
+        #: dataset actions in the key's units, ``(N, action_dim)``
+        self.scaled_actions = self.scale_actions(dataset.actions)
+        #: dataset keys ``[beta * s_hat, a]``, ``(N, obs_dim + action_dim)``: the one copy of the data
+        self.dataset_keys = np.ascontiguousarray(self._keys_scaled(dataset.observations, self.scaled_actions))
+        self.tree = KDTree(self.dataset_keys, leafsize=leafsize)
+        self.d_max = float(2.0 * np.sqrt(self.action_dim)) if d_max is None else float(d_max)
+        self.epsilon_percentile = float(epsilon_percentile)
+        self.epsilon = float(epsilon) if epsilon is not None else self.calibrate_epsilon(calibration_samples, seed)
+
+        # Candidate pairs for queries at dataset states: trajectory neighbours of the same episode.
+        self.neighbour_window = int(neighbour_window)
+        self._episode_id = np.cumsum(np.concatenate([[0], (dataset.terminals | dataset.timeouts)[:-1]])).astype(np.int64)
+        self._torch_cache: dict[th.device, tuple[th.Tensor, th.Tensor]] = {}
+
+    # ------------------------------------------------------------------------------------------ keys
+    def __len__(self) -> int:
+        return len(self.dataset_keys)
+
+    @property
+    def key_dim(self) -> int:
+        return self.obs_dim + self.action_dim
+
+    def scale_actions(self, actions: np.ndarray) -> np.ndarray:
+        """Rescale environment actions to ``[-1, 1]`` (identity when no action space was given)."""
+        actions = np.asarray(actions, dtype=np.float32).reshape(-1, self.action_dim)
+        if self.action_space is None:
+            return actions
+        low = self.action_space.low.reshape(-1).astype(np.float32)
+        high = self.action_space.high.reshape(-1).astype(np.float32)
+        if np.all(low == -1.0) and np.all(high == 1.0):
+            return actions
+        return (2.0 * (actions - low) / (high - low) - 1.0).astype(np.float32)
+
+    def normalize_obs(self, obs: np.ndarray) -> np.ndarray:
+        """``s_hat = (s - mean) / std`` with the dataset statistics."""
+        obs = np.asarray(obs, dtype=np.float32).reshape(-1, self.obs_dim)
+        return (obs - self.obs_mean) / self.obs_std
+
+    def _keys_scaled(self, obs: np.ndarray, scaled_actions: np.ndarray) -> np.ndarray:
+        state_part = self.beta * self.normalize_obs(obs)
+        return np.concatenate([state_part, np.asarray(scaled_actions, dtype=np.float32)], axis=1).astype(np.float32)
+
+    def keys(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Key vectors ``[beta * s_hat, a]`` of the pairs, ``(n, obs_dim + action_dim)``."""
+        obs, actions = self._check_pairs(obs, actions)
+        return self._keys_scaled(obs, self.scale_actions(actions))
+
+    # ------------------------------------------------------------------------------------------ queries
+    def query(self, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Exact nearest dataset key of each pair: ``(distances, dataset indices)``."""
+        obs, actions = self._check_pairs(obs, actions)
+        return self.query_scaled(obs, self.scale_actions(actions))
+
+    def query_scaled(self, obs: np.ndarray, scaled_actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Like :meth:`query`, with actions already in ``[-1, 1]``."""
+        keys = np.ascontiguousarray(self._keys_scaled(obs, scaled_actions))
+        dist, idx = self.tree.query(keys, k=1)
+        return dist.astype(np.float32), idx.astype(np.int64)
+
+    def distance(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Exact point-to-set distance ``d(s, a)`` of each pair to the dataset keys, ``(n,)``."""
+        return self.query(obs, actions)[0]
+
+    def nearest_actions(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Action (environment units) of the nearest dataset key of each pair, ``(n, action_dim)``."""
+        _, idx = self.query(obs, actions)
+        return self.unscale_actions(self.scaled_actions[idx])
+
+    def unscale_actions(self, scaled_actions: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`scale_actions`."""
+        if self.action_space is None:
+            return scaled_actions
+        low = self.action_space.low.reshape(-1).astype(np.float32)
+        high = self.action_space.high.reshape(-1).astype(np.float32)
+        return (low + 0.5 * (scaled_actions + 1.0) * (high - low)).astype(np.float32)
+
+    def cost(self, obs: np.ndarray, actions: np.ndarray, epsilon: float | None = None, kind: CostKind = "value") -> np.ndarray:
+        """Violation cost ``h`` of each pair: ``h > 0`` out of distribution, ``h <= 0`` in distribution.
+
+        :param epsilon: tolerance (defaults to :attr:`epsilon`)
+        :param kind: ``"value"``: ``min(d, d_max) - epsilon``; ``"binary"``: ``1[d > epsilon]``
+        """
+        return self.cost_from_distance(self.distance(obs, actions), epsilon, kind)
+
+    def cost_from_distance(self, distance: np.ndarray | th.Tensor, epsilon: float | None = None, kind: CostKind = "value"):
+        """The cost ``h`` for given distances (numpy or torch, same type out)."""
+        eps = self.epsilon if epsilon is None else float(epsilon)
+        if kind == "value":
+            if isinstance(distance, th.Tensor):
+                return th.clamp(distance, max=self.d_max) - eps
+            return (np.minimum(distance, self.d_max) - eps).astype(np.float32)
+        if kind == "binary":
+            if isinstance(distance, th.Tensor):
+                return (distance > eps).to(distance.dtype)
+            return (np.asarray(distance) > eps).astype(np.float32)
+        raise ValueError(f"Unknown cost kind {kind!r}: use 'value' or 'binary'.")
+
+    # ------------------------------------------------------------------------------------------ training path
+    def distance_at_indices(
+        self, state_indices: th.Tensor, scaled_actions: th.Tensor, bound_groups: int = 4
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Exact distance of ``(s_i, a)`` for dataset states ``s_i`` given by index, with actions in ``[-1, 1]``.
+
+        Exactness: the candidates (the pair itself and its trajectory neighbours of the same episode)
+        give an upper bound ``U`` that a dataset key attains, so ``d <= U``. The KD-tree is queried
+        with ``distance_upper_bound >= U`` (queries are grouped by bound, so that each group gets a
+        tight one); it returns the nearest key closer than its bound, if any. Hence ``d = min(tree, U)``.
+        The two halves are :meth:`candidate_bounds` (torch, on the training device) and
+        :meth:`refine` (KD-tree, releases the GIL), so that a caller can run them apart.
+
+        :param state_indices: ``(B,)`` dataset indices of the query states
+        :param scaled_actions: ``(B, action_dim)`` query actions in ``[-1, 1]`` (any device)
+        :param bound_groups: number of groups of queries that share one upper bound
+        :return: ``(distances (B,), nearest dataset indices (B,))`` on the actions' device
+        """
+        dist, nearest = self.refine(*self.candidate_bounds(state_indices, scaled_actions), bound_groups=bound_groups)
+        device = scaled_actions.device
+        return th.as_tensor(dist, device=device), th.as_tensor(nearest, device=device)
+
+    def candidate_bounds(
+        self, state_indices: th.Tensor, scaled_actions: th.Tensor
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Query keys, the candidate upper bound ``U`` and the candidate attaining it (numpy arrays)."""
+        device = scaled_actions.device
+        keys_t, episode_t = self._torch_tensors(device)
+        idx = state_indices.to(device=device, dtype=th.long)
+        with th.no_grad():
+            offsets = th.arange(-self.neighbour_window, self.neighbour_window + 1, device=device)
+            cand = (idx[:, None] + offsets[None, :]).clamp_(0, len(self) - 1)
+            valid = episode_t[cand] == episode_t[idx][:, None]
+            query_keys = th.cat([keys_t[idx, : self.obs_dim], scaled_actions.detach().float()], dim=1)
+            cand_dist = th.linalg.vector_norm(keys_t[cand] - query_keys[:, None, :], dim=2)
+            bound, best = cand_dist.masked_fill_(~valid, float("inf")).min(dim=1)
+            nearest = cand.gather(1, best[:, None])[:, 0]
+        return query_keys.cpu().numpy(), bound.cpu().numpy(), nearest.cpu().numpy()
+
+    def refine(
+        self, query_keys: np.ndarray, bound: np.ndarray, nearest: np.ndarray, bound_groups: int = 4
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Exact distances from candidate bounds: KD-tree search for keys closer than each bound."""
+        dist = bound.astype(np.float32).copy()
+        nearest = nearest.astype(np.int64).copy()
+        order = np.argsort(bound)
+        for group in np.array_split(order, max(1, min(bound_groups, len(order)))):
+            if len(group) == 0:
+                continue
+            # The margin covers float32 rounding between the two computations of a distance.
+            upper = float(bound[group].max()) * (1.0 + 1e-6) + 1e-12
+            if upper <= 1e-12:
+                continue  # every query of the group sits on a dataset key: distance 0
+            d, i = self.tree.query(np.ascontiguousarray(query_keys[group]), k=1, distance_upper_bound=upper)
+            found = np.isfinite(d) & (d < dist[group])
+            dist[group[found]] = d[found]
+            nearest[group[found]] = i[found]
+        return dist, nearest
+
+    def _torch_tensors(self, device: th.device) -> tuple[th.Tensor, th.Tensor]:
+        if device not in self._torch_cache:
+            # On the CPU these share memory with the numpy arrays (no copy).
+            self._torch_cache[device] = (
+                th.as_tensor(self.dataset_keys, device=device),
+                th.as_tensor(self._episode_id, device=device),
+            )
+        return self._torch_cache[device]
+
+    # ------------------------------------------------------------------------------------------ calibration
+    def calibrate_epsilon(self, n_samples: int = 20_000, seed: int | None = 0) -> float:
+        """The ``epsilon_percentile``-th percentile of leave-one-out nearest-neighbour distances.
+
+        For a subsample of dataset keys, the distance to the nearest *other* dataset key (a
+        duplicate counts, at distance 0). With a single key the calibration is undefined and raises.
+        """
+        n = len(self)
+        if n < 2:
+            raise ValueError("epsilon calibration needs at least 2 dataset pairs; pass epsilon explicitly.")
+        rng = np.random.default_rng(seed)
+        sample = rng.choice(n, size=min(n, n_samples), replace=False) if n > n_samples else np.arange(n)
+        dist, _ = self.tree.query(np.ascontiguousarray(self.dataset_keys[sample]), k=2)
+        loo = dist[:, 1].astype(np.float64)
+        return float(np.percentile(loo, self.epsilon_percentile))
+
+    # ------------------------------------------------------------------------------------------ helpers
+    def _check_pairs(self, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        obs = np.asarray(obs, dtype=np.float32)
+        actions = np.asarray(actions, dtype=np.float32)
+        obs = obs.reshape(1, -1) if obs.ndim == 1 else obs.reshape(len(obs), -1)
+        actions = actions.reshape(1, -1) if actions.ndim == 1 else actions.reshape(len(actions), -1)
+        if obs.shape[1] != self.obs_dim:
+            raise ValueError(f"obs have dimension {obs.shape[1]}, the dataset's observations {self.obs_dim}.")
+        if actions.shape[1] != self.action_dim:
+            raise ValueError(f"actions have dimension {actions.shape[1]}, the dataset's actions {self.action_dim}.")
+        if len(obs) != len(actions):
+            raise ValueError(f"Length mismatch: {len(obs)} observations but {len(actions)} actions.")
+        if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(actions))):
+            raise ValueError("obs and actions must be finite (found NaN or inf).")
+        return obs, actions

@@ -1,0 +1,67 @@
+"""The Dataset Feasibility Function (DFF): reachability target and loss (DESIGN.md §3).
+
+``F(s, a)`` estimates the worst future violation ``max_t h(s_t, a_t)`` with ``a_0 = a`` and
+``a_t = pi(s_t)`` afterwards, where ``h > 0`` is a violation. It is learned with the discounted
+reachability Bellman operator (Fisac et al., 2019, "Bridging Hamilton-Jacobi safety analysis and
+reinforcement learning", eq. 11), written for a cost whose maximum is sought:
+
+    y = h(s, a)                                                   if s is terminal
+    y = (1 - gamma_F) * h(s, a) + gamma_F * max(h(s, a), B')      otherwise,
+    B' = max(h(s', a'), F1_target(s', a'), F2_target(s', a'))     (pessimistic: max over twins)
+
+A time-out is not a termination: it bootstraps.
+"""
+
+from __future__ import annotations
+
+import torch as th
+import torch.nn.functional as F
+
+
+def reachability_target(
+    cost: th.Tensor,
+    next_cost: th.Tensor,
+    next_feasibility: th.Tensor,
+    dones: th.Tensor,
+    gamma_f: float,
+) -> th.Tensor:
+    """The DFF regression target ``y``.
+
+    :param cost: ``h(s, a)``, ``(B, 1)``
+    :param next_cost: ``h(s', a')`` at the TD3 target action, ``(B, 1)``
+    :param next_feasibility: target DFFs ``F_j_target(s', a')``, ``(B, n)``
+    :param dones: 1 for a true termination (not a time-out), ``(B, 1)``
+    :param gamma_f: DFF discount ``gamma_F``
+    :return: ``y``, ``(B, 1)``
+    """
+    bootstrap = th.maximum(next_cost, next_feasibility.max(dim=1, keepdim=True).values)
+    continued = (1.0 - gamma_f) * cost + gamma_f * th.maximum(cost, bootstrap)
+    return th.where(dones > 0.5, cost, continued)
+
+
+def dff_loss(
+    feasibility: th.Tensor,
+    target: th.Tensor,
+    policy_feasibility: th.Tensor,
+    policy_cost: th.Tensor,
+    lower_bound_coef: float,
+) -> tuple[th.Tensor, th.Tensor]:
+    """DFF loss: regression on the target plus a lower bound where the actor takes its gradient.
+
+    ``sum_j mean((F_j(s, a) - y)^2) + c_lb * sum_j mean(relu(h(s, pi(s)) - F_j(s, pi(s)))^2)``:
+    ``F`` can never be below the immediate cost, and the second term enforces that at the
+    policy's actions, which the dataset pairs never show (there ``h = -epsilon``).
+
+    :param feasibility: ``F_j(s, a)`` at dataset pairs, ``(B, n)``
+    :param target: ``y``, ``(B, 1)``
+    :param policy_feasibility: ``F_j(s, pi(s))``, ``(B, n)``
+    :param policy_cost: ``h(s, pi(s))``, ``(B, 1)``
+    :param lower_bound_coef: ``c_lb``
+    :return: ``(total loss, regression part)``
+    """
+    n = feasibility.shape[1]
+    regression = F.mse_loss(feasibility, target.expand_as(feasibility), reduction="mean") * n
+    if lower_bound_coef == 0.0:
+        return regression, regression
+    lower = th.relu(policy_cost - policy_feasibility).pow(2).mean() * n
+    return regression + lower_bound_coef * lower, regression

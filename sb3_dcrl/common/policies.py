@@ -1,0 +1,230 @@
+"""Policy parts shared by both DCRL algorithms: an observation normaliser and a fused critic ensemble.
+
+The policy is SB3's ``TD3Policy`` (actor, actor target, critic, critic target, ``predict``,
+``scale_action``) with two changes:
+
+- the features extractor normalises observations with the dataset mean and std, held as buffers,
+  so a saved model predicts without its dataset;
+- the critic is one batched ensemble holding the Q-networks *and* the Dataset Feasibility
+  Functions F_j. They all see the same ``(s, a)``; running them as one ``baddbmm`` ensemble is
+  faster on the CPU than separate MLPs (DESIGN.md §4). Its ``forward`` still returns the tuple of
+  Q-values SB3's ``ContinuousCritic`` returns, and ``q1_forward`` is kept.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BaseModel
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.td3.policies import TD3Policy
+from torch import nn
+
+
+class NormalizedFlattenExtractor(BaseFeaturesExtractor):
+    """Flatten the observation and normalise it, ``(s - mean) / std``, with statistics stored as buffers.
+
+    The statistics start at mean 0, std 1 and are set from the dataset by
+    :meth:`DCRLPolicy.set_observation_normalization`; they are saved with the policy.
+
+    :param observation_space: a ``Box`` space
+    """
+
+    obs_mean: th.Tensor
+    obs_std: th.Tensor
+
+    def __init__(self, observation_space: spaces.Box) -> None:
+        n_features = int(np.prod(observation_space.shape))
+        super().__init__(observation_space, n_features)
+        self.register_buffer("obs_mean", th.zeros(n_features))
+        self.register_buffer("obs_std", th.ones(n_features))
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        return (th.flatten(observations, start_dim=1) - self.obs_mean) / self.obs_std
+
+
+class EnsembleLinear(nn.Module):
+    """``n_members`` independent linear layers applied as one batched matrix product.
+
+    Weights are ``(n_members, in, out)``; initialised like ``nn.Linear`` (uniform in ``±1/sqrt(in)``).
+    """
+
+    def __init__(self, n_members: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight = nn.Parameter(th.empty(n_members, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(th.empty(n_members, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x: th.Tensor, members: slice = slice(None)) -> th.Tensor:
+        """``x``: ``(n, B, in)`` -> ``(n, B, out)`` for the ``n`` members selected by ``members``."""
+        return th.baddbmm(self.bias[members], x, self.weight[members])
+
+
+class EnsembleMLP(nn.Module):
+    """A batched ensemble of MLPs with scalar outputs, sharing the input ``(B, in)``.
+
+    :param n_members: number of networks
+    :param in_features: input size
+    :param net_arch: hidden layer sizes
+    :param activation_fn: activation between layers
+    """
+
+    def __init__(self, n_members: int, in_features: int, net_arch: list[int], activation_fn: type[nn.Module]) -> None:
+        super().__init__()
+        sizes = [in_features, *net_arch, 1]
+        self.n_members = n_members
+        self.layers = nn.ModuleList(EnsembleLinear(n_members, i, o) for i, o in itertools.pairwise(sizes))
+        self.activation = activation_fn()
+
+    def forward(self, x: th.Tensor, members: slice = slice(None)) -> th.Tensor:
+        """``x``: ``(B, in)`` -> ``(B, n)`` for the ``n`` members selected by the slice ``members``.
+
+        Selecting members slices the stacked weights (a view): unselected members cost nothing.
+        """
+        n = len(range(*members.indices(self.n_members)))
+        h = x.unsqueeze(0).expand(n, *x.shape)
+        for i, layer in enumerate(self.layers):
+            h = layer(h, members)
+            if i < len(self.layers) - 1:
+                h = self.activation(h)
+        return h.squeeze(-1).transpose(0, 1)
+
+
+class DCRLCritic(BaseModel):
+    """Q-networks and Dataset Feasibility Functions as one fused ensemble.
+
+    Columns of :meth:`all_values`: the ``n_critics`` Q-values first, then the ``n_feasibility``
+    DFF values ``F_j(s, a)`` (``F > 0``: a violation is expected from ``(s, a)`` on).
+
+    :param observation_space: observation space
+    :param action_space: action space
+    :param net_arch: hidden layer sizes of every member
+    :param features_extractor: features extractor
+    :param features_dim: number of features
+    :param activation_fn: activation function
+    :param normalize_images: unused (Box observations only), kept for SB3's interface
+    :param n_critics: number of Q-networks
+    :param n_feasibility: number of DFF networks
+    :param share_features_extractor: whether the features extractor is shared with the actor
+    """
+
+    features_extractor: BaseFeaturesExtractor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        net_arch: list[int],
+        features_extractor: BaseFeaturesExtractor,
+        features_dim: int,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        normalize_images: bool = True,
+        n_critics: int = 2,
+        n_feasibility: int = 2,
+        share_features_extractor: bool = False,
+    ) -> None:
+        super().__init__(
+            observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
+        )
+        action_dim = int(np.prod(action_space.shape))
+        self.share_features_extractor = share_features_extractor
+        self.n_critics = n_critics
+        self.n_feasibility = n_feasibility
+        self.ensemble = EnsembleMLP(n_critics + n_feasibility, features_dim + action_dim, net_arch, activation_fn)
+
+    def all_values(self, obs: th.Tensor, actions: th.Tensor, members: slice = slice(None)) -> th.Tensor:
+        """Members at ``(obs, actions)``: ``(B, n_critics + n_feasibility)``, or the columns ``members``."""
+        with th.set_grad_enabled(not self.share_features_extractor):
+            features = self.extract_features(obs, self.features_extractor)
+        return self.ensemble(th.cat([features, actions], dim=1), members)
+
+    def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        """The Q-values, as SB3's ``ContinuousCritic`` returns them: a tuple of ``(B, 1)`` tensors."""
+        values = self.all_values(obs, actions)
+        return tuple(values[:, i : i + 1] for i in range(self.n_critics))
+
+    def q1_forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """Q1 only."""
+        return self.all_values(obs, actions, slice(0, 1))
+
+    def feasibility(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """The DFF values ``F_j(s, a)``: ``(B, n_feasibility)``."""
+        return self.all_values(obs, actions, slice(self.n_critics, None))
+
+
+class DCRLPolicy(TD3Policy):
+    """SB3's ``TD3Policy`` with a normalising features extractor and the fused :class:`DCRLCritic`.
+
+    Takes every argument of ``TD3Policy``, plus:
+
+    :param n_feasibility: number of DFF networks in the critic ensemble (2 for DCRL_DFG, 4 for DCRL_DFI)
+    """
+
+    critic: DCRLCritic  # type: ignore[assignment]
+    critic_target: DCRLCritic  # type: ignore[assignment]
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = NormalizedFlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        share_features_extractor: bool = False,
+        n_feasibility: int = 2,
+    ) -> None:
+        self.n_feasibility = n_feasibility
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            # TD3+BC and PRDC use 256x256 networks (SB3's TD3 default is 400x300).
+            net_arch=[256, 256] if net_arch is None else net_arch,
+            activation_fn=activation_fn,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs=features_extractor_kwargs,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            n_critics=n_critics,
+            share_features_extractor=share_features_extractor,
+        )
+
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> DCRLCritic:  # type: ignore[override]
+        critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
+        return DCRLCritic(**critic_kwargs, n_feasibility=self.n_feasibility).to(self.device)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data["n_feasibility"] = self.n_feasibility
+        return data
+
+    def set_observation_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
+        """Set the observation statistics of every :class:`NormalizedFlattenExtractor` of the policy."""
+        mean_t = th.as_tensor(np.asarray(mean, dtype=np.float32).reshape(-1), device=self.device)
+        std_t = th.as_tensor(np.asarray(std, dtype=np.float32).reshape(-1), device=self.device)
+        for module in self.modules():
+            if isinstance(module, NormalizedFlattenExtractor):
+                module.obs_mean.copy_(mean_t)
+                module.obs_std.copy_(std_t)
+
+    def obs_as_tensor(self, observation: PyTorchObs | np.ndarray) -> th.Tensor:
+        """A ``(n, obs_dim)`` float tensor on the policy's device from an array of observations."""
+        obs = th.as_tensor(np.asarray(observation, dtype=np.float32), device=self.device)
+        return obs.reshape(-1, *self.observation_space.shape)  # type: ignore[misc]
+
+
+# SB3 looks up policies by alias on each algorithm; both algorithms use this one.
+MlpPolicy = DCRLPolicy

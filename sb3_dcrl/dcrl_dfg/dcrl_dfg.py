@@ -1,0 +1,397 @@
+"""DCRL-DFG: Dataset Feasibility Guidance (DESIGN.md §3).
+
+TD3-style actor-critic trained offline, plus twin Dataset Feasibility Functions ``F_1, F_2``
+trained on the exact nearest-neighbour cost ``h`` of ``(beta * s, a)`` to the dataset. The actor
+minimises
+
+    L_pi = -(alpha / mean|Q1|) * Q1(s, pi(s)) + lambda * mean(max_j F_j(s, pi(s)))
+           + nn_action_weight * mean(||pi(s) - a_nn||^2),
+
+with ``lambda`` fixed or adapted by dual ascent, ``lambda <- max(0, lambda + eta * mean(max_j F_j))``.
+``lambda = 0`` with ``nn_action_weight = 1`` is PRDC (Ran et al., 2023, "Policy Regularization
+with Dataset Constraint for Offline Reinforcement Learning", eq. 6), the ablation.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, ClassVar, NamedTuple, TypeVar
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import polyak_update
+
+from sb3_dcrl.common.buffers import DatasetConstraintSamples
+from sb3_dcrl.common.constraint import CostKind, DatasetConstraint
+from sb3_dcrl.common.feasibility import dff_loss, reachability_target
+from sb3_dcrl.common.offline import DatasetSpec, OfflineAlgorithm
+from sb3_dcrl.common.policies import DCRLPolicy
+from sb3_dcrl.dcrl_dfg.policies import MlpPolicy
+
+SelfDCRL_DFG = TypeVar("SelfDCRL_DFG", bound="DCRL_DFG")
+
+
+class _PreparedBatch(NamedTuple):
+    """A sampled batch with its actions and the pending exact-distance queries."""
+
+    batch: DatasetConstraintSamples
+    policy_actions: th.Tensor
+    next_actions: th.Tensor
+    distances: Future | tuple[th.Tensor, th.Tensor, th.Tensor]
+
+
+class DCRL_DFG(OfflineAlgorithm):
+    """Dataset Feasibility Guidance, an offline actor-critic with a Dataset Feasibility Function.
+
+    :param policy: the policy model (``"MlpPolicy"``)
+    :param env: the environment (spaces and evaluation only; ``learn()`` never steps it)
+    :param dataset: an :class:`~sb3_dcrl.datasets.OfflineDataset`, a path or a registered name
+    :param learning_rate: learning rate of the actor and of the critic ensemble (Q and DFF)
+    :param batch_size: minibatch size
+    :param tau: Polyak coefficient of all target networks
+    :param gamma: discount of the Q-networks
+    :param policy_delay: the actor and the targets are updated every ``policy_delay`` steps (TD3)
+    :param target_policy_noise: std of the TD3 target smoothing noise
+    :param target_noise_clip: clip of the target smoothing noise
+    :param alpha: weight of the normalised Q term of the actor loss (TD3+BC's alpha)
+    :param beta: weight of the state part of the key ``[beta * s_hat, a]``
+    :param epsilon: tolerance of the cost ``h``; ``None`` calibrates it (see ``epsilon_percentile``)
+    :param epsilon_percentile: percentile of leave-one-out nearest-neighbour distances used as epsilon
+    :param cost_kind: ``"value"`` (``h = min(d, d_max) - epsilon``) or ``"binary"`` (``h = 1[d > epsilon]``)
+    :param d_max: clip of the distance in the value cost (``None``: ``2 * sqrt(action_dim)``)
+    :param dff_gamma: discount ``gamma_F`` of the DFF's reachability target
+    :param dff_lower_bound_coef: weight ``c_lb`` of the DFF lower-bound term at the policy's actions
+    :param lambda_init: DFF weight ``lambda`` of the actor loss (its start value under dual ascent)
+    :param lambda_lr: dual-ascent step ``eta``; 0 keeps ``lambda`` fixed
+    :param lambda_max: upper clip of ``lambda`` under dual ascent
+    :param nn_action_weight: weight of PRDC's ``||pi(s) - a_nn||^2`` term (0: off)
+    :param normalize_states: normalise observations with the dataset statistics (policy and keys)
+    :param prefetch: compute the next batch's exact distances in a worker thread while the networks
+        update (the actions used are those of the networks before the update, and the costs are
+        exact for those actions); ``False`` computes them in line
+    :param neighbour_window: trajectory neighbours used as candidate bounds of the exact search
+    :param stats_window_size: SB3 logging window
+    :param tensorboard_log: tensorboard log folder
+    :param policy_kwargs: extra arguments of the policy (e.g. ``net_arch``)
+    :param verbose: verbosity
+    :param seed: random seed
+    :param device: PyTorch device
+    :param _init_setup_model: build the networks on creation
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+
+    def __init__(
+        self,
+        policy: str | type[DCRLPolicy],
+        env: GymEnv | str | None,
+        dataset: DatasetSpec | None = None,
+        learning_rate: float | Schedule = 3e-4,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        policy_delay: int = 2,
+        target_policy_noise: float = 0.2,
+        target_noise_clip: float = 0.5,
+        alpha: float = 2.5,
+        beta: float = 2.0,
+        epsilon: float | None = None,
+        epsilon_percentile: float = 90.0,
+        cost_kind: CostKind = "value",
+        d_max: float | None = None,
+        dff_gamma: float = 0.99,
+        dff_lower_bound_coef: float = 1.0,
+        lambda_init: float = 1.0,
+        lambda_lr: float = 0.0,
+        lambda_max: float = 100.0,
+        nn_action_weight: float = 0.0,
+        normalize_states: bool = True,
+        prefetch: bool = True,
+        neighbour_window: int = 2,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        _check_args(
+            beta=beta,
+            policy_delay=policy_delay,
+            cost_kind=cost_kind,
+            dff_gamma=dff_gamma,
+            lambda_init=lambda_init,
+            lambda_lr=lambda_lr,
+            nn_action_weight=nn_action_weight,
+            alpha=alpha,
+            epsilon=epsilon,
+        )
+        self.policy_delay = policy_delay
+        self.target_policy_noise = target_policy_noise
+        self.target_noise_clip = target_noise_clip
+        self.alpha = alpha
+        self.beta = beta
+        self.epsilon = epsilon
+        self.epsilon_percentile = epsilon_percentile
+        self.cost_kind: CostKind = cost_kind
+        self.d_max = d_max
+        self.dff_gamma = dff_gamma
+        self.dff_lower_bound_coef = dff_lower_bound_coef
+        self.lambda_ = float(lambda_init)
+        self.lambda_lr = lambda_lr
+        self.lambda_max = lambda_max
+        self.nn_action_weight = nn_action_weight
+        self.prefetch = prefetch
+        self.neighbour_window = neighbour_window
+        self._executor: ThreadPoolExecutor | None = None
+        self._pending: _PreparedBatch | None = None
+        super().__init__(
+            policy,
+            env,
+            dataset=dataset,
+            learning_rate=learning_rate,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            normalize_states=normalize_states,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=_init_setup_model,
+        )
+        self.policy_kwargs.setdefault("n_feasibility", 2)
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------------------------------ setup
+    def _constraint_kwargs(self) -> dict[str, Any]:
+        return {
+            "beta": self.beta,
+            "normalize_states": self.normalize_states,
+            "epsilon": self.epsilon,
+            "epsilon_percentile": self.epsilon_percentile,
+            "d_max": self.d_max,
+            "neighbour_window": self.neighbour_window,
+        }
+
+    def _on_dataset_attached(self, constraint: DatasetConstraint) -> None:
+        #: the epsilon in use (calibrated when ``epsilon=None``); saved with the model
+        self.epsilon_ = constraint.epsilon
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_executor", "_pending"]
+
+    # ------------------------------------------------------------------------------------------ public API
+    def feasibility(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """DFF value ``max_j F_j(s, a)`` of each pair (actions in the env's units): ``<= 0`` means in distribution.
+
+        Works on a loaded model without its dataset.
+        """
+        obs_t = self._obs_tensor(obs)
+        actions_t = self._scaled_action_tensor(actions, len(obs_t))
+        with th.no_grad():
+            values = self.policy.critic.feasibility(obs_t, actions_t)
+        return values.max(dim=1).values.cpu().numpy()
+
+    def state_feasibility(self, obs: np.ndarray) -> np.ndarray:
+        """State view ``C(s) = max_j F_j(s, pi(s))``; the feasible zone is ``{s : C(s) <= 0}``."""
+        obs_t = self._obs_tensor(obs)
+        with th.no_grad():
+            values = self.policy.critic.feasibility(obs_t, self.actor(obs_t))
+        return values.max(dim=1).values.cpu().numpy()
+
+    def learn(
+        self: SelfDCRL_DFG,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1000,
+        tb_log_name: str = "DCRL_DFG",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfDCRL_DFG:
+        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
+
+    # ------------------------------------------------------------------------------------------ training
+    def _prepare(self, batch: DatasetConstraintSamples) -> _PreparedBatch:
+        """Policy and target actions of a batch, and its exact distance queries (in a worker if prefetching)."""
+        with th.no_grad():
+            policy_actions = self.actor(batch.observations)
+            noise = th.randn_like(batch.actions).mul_(self.target_policy_noise)
+            noise = noise.clamp_(-self.target_noise_clip, self.target_noise_clip)
+            next_actions = (self.actor_target(batch.next_observations) + noise).clamp_(-1.0, 1.0)
+        candidates_start = time.perf_counter()
+        constraint = self.constraint
+        # Candidate bounds on the training device now; the KD-tree refinement (GIL released) later.
+        inside = batch.next_indices >= 0
+        policy_query = constraint.candidate_bounds(batch.indices, policy_actions)
+        next_query = constraint.candidate_bounds(batch.next_indices[inside], next_actions[inside])
+        # Next states that are not dataset states (episode ends) need a full query, except true
+        # terminations, whose next state is never bootstrapped from.
+        outside = (~inside) & (batch.dones[:, 0] < 0.5)
+        outside_query = (batch.next_observations[outside].cpu().numpy(), next_actions[outside].cpu().numpy())
+        args = (policy_query, next_query, outside_query, inside.cpu().numpy(), outside.cpu().numpy())
+        self._nn_candidate_seconds += time.perf_counter() - candidates_start
+        if self.prefetch:
+            if self._executor is None:
+                self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dcrl-nn")
+            return _PreparedBatch(batch, policy_actions, next_actions, self._executor.submit(self._distances, *args))
+        return _PreparedBatch(batch, policy_actions, next_actions, self._distances(*args))
+
+    def _distances(
+        self,
+        policy_query: tuple[np.ndarray, np.ndarray, np.ndarray],
+        next_query: tuple[np.ndarray, np.ndarray, np.ndarray],
+        outside_query: tuple[np.ndarray, np.ndarray],
+        inside: np.ndarray,
+        outside: np.ndarray,
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Exact ``d(s, pi(s))``, its nearest dataset index, and ``d(s', a')``; timed for the logs."""
+        start = time.perf_counter()
+        constraint = self.constraint
+        d_policy, nearest = constraint.refine(*policy_query)
+        d_next = np.zeros(len(inside), dtype=np.float32)
+        if inside.any():
+            d_next[inside] = constraint.refine(*next_query)[0]
+        if outside.any():
+            d_next[outside] = constraint.query_scaled(*outside_query)[0]
+        self._nn_seconds += time.perf_counter() - start
+        return (
+            th.as_tensor(d_policy, device=self.device),
+            th.as_tensor(nearest, device=self.device),
+            th.as_tensor(d_next, device=self.device),
+        )
+
+    def _end_training(self) -> None:
+        if self._pending is not None and isinstance(self._pending.distances, Future):
+            self._pending.distances.result()
+        self._pending = None
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+
+    def _next_batch(self, batch_size: int) -> tuple[_PreparedBatch, th.Tensor, th.Tensor, th.Tensor]:
+        assert self.replay_buffer is not None
+        if self._pending is None or len(self._pending.batch.indices) != batch_size:
+            self._pending = self._prepare(self.replay_buffer.sample(batch_size))
+        current = self._pending
+        if self.prefetch:
+            # Queue the next batch's queries: they run while this step's networks update.
+            self._pending = self._prepare(self.replay_buffer.sample(batch_size))
+        else:
+            self._pending = None
+        wait_start = time.perf_counter()
+        distances = current.distances.result() if isinstance(current.distances, Future) else current.distances
+        self._nn_wait_seconds += time.perf_counter() - wait_start
+        return current, *distances
+
+    def _train_step(self, batch_size: int) -> None:
+        if not hasattr(self, "_nn_seconds"):
+            self._reset_timers()
+        step_start = time.perf_counter()
+        prepared, d_policy, nearest, d_next = self._next_batch(batch_size)
+        batch = prepared.batch
+        constraint = self.constraint
+        n_q = self.critic.n_critics
+        policy_actions = prepared.policy_actions
+
+        with th.no_grad():
+            # Every dataset pair is a dataset key: d = 0, so h(s, a) = cost(0) exactly.
+            cost = constraint.cost_from_distance(th.zeros_like(batch.rewards), self.epsilon_, self.cost_kind)
+            next_cost = constraint.cost_from_distance(d_next[:, None], self.epsilon_, self.cost_kind)
+            policy_cost = constraint.cost_from_distance(d_policy[:, None], self.epsilon_, self.cost_kind)
+            target_values = self.critic_target.all_values(batch.next_observations, prepared.next_actions)
+            next_q = target_values[:, :n_q].min(dim=1, keepdim=True).values
+            target_q = batch.rewards + (1.0 - batch.dones) * self.gamma * next_q
+            target_f = reachability_target(cost, next_cost, target_values[:, n_q:], batch.dones, self.dff_gamma)
+
+        # The fused ensemble on the dataset pairs (all members), and its DFF members on the policy's pairs.
+        data_values = self.critic.all_values(batch.observations, batch.actions)
+        policy_f = self.critic.all_values(batch.observations, policy_actions, slice(n_q, None))
+        q_values = data_values[:, :n_q]
+        critic_loss = F.mse_loss(q_values, target_q.expand_as(q_values)) * n_q
+        f_loss, f_regression = dff_loss(data_values[:, n_q:], target_f, policy_f, policy_cost, self.dff_lower_bound_coef)
+        self.critic.optimizer.zero_grad()
+        (critic_loss + f_loss).backward()
+        self.critic.optimizer.step()
+
+        self._record("train/critic_loss", critic_loss.item())
+        self._record("train/dff_loss", f_loss.item())
+        self._record("train/dff_regression_loss", f_regression.item())
+        self._record("train/mean_distance", d_policy.mean().item())
+        self._record("train/ood_rate", (policy_cost > 0).float().mean().item())
+
+        if self._n_updates % self.policy_delay == 0:
+            self._actor_step(batch, constraint, nearest)
+            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+            polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+
+        self._step_seconds += time.perf_counter() - step_start
+        self._steps_timed += 1
+        if self._steps_timed % 100 == 0:
+            # Share of the step's wall time spent waiting for, or computing, nearest neighbours:
+            # "blocking" is what the training loop loses (candidates + waiting for the worker),
+            # "compute" is all nearest-neighbour work, partly overlapped with the network update.
+            self._record("time/nn_blocking_share", (self._nn_wait_seconds + self._nn_candidate_seconds) / self._step_seconds)
+            self._record("time/nn_compute_share", (self._nn_seconds + self._nn_candidate_seconds) / self._step_seconds)
+            self._reset_timers()
+
+    def _actor_step(self, batch: DatasetConstraintSamples, constraint: DatasetConstraint, nearest: th.Tensor) -> None:
+        n_q = self.critic.n_critics
+        actions = self.actor(batch.observations)
+        if n_q == 1:
+            values = self.critic.all_values(batch.observations, actions)
+            q1, f_values = values[:, 0], values[:, 1:]
+        else:
+            # Q1 and the DFFs only: Q2 .. Qn take no part in the actor loss.
+            q1 = self.critic.all_values(batch.observations, actions, slice(0, 1))[:, 0]
+            f_values = self.critic.all_values(batch.observations, actions, slice(n_q, None))
+        f_max = f_values.max(dim=1).values
+        q_weight = self.alpha / q1.abs().mean().detach().clamp(min=1e-6)
+        actor_loss = -q_weight * q1.mean() + self.lambda_ * f_max.mean()
+        if self.nn_action_weight > 0.0:
+            nn_actions = self.replay_buffer._tensors["actions"][nearest]  # type: ignore[union-attr]
+            nn_term = (actions - nn_actions).pow(2).sum(dim=1).mean()
+            actor_loss = actor_loss + self.nn_action_weight * nn_term
+            self._record("train/nn_action_loss", nn_term.item())
+        self.actor.optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor.optimizer.step()
+        mean_f = f_max.mean().item()
+        if self.lambda_lr > 0.0:
+            # Dual ascent on the constraint mean_j max F_j(s, pi(s)) <= 0.
+            self.lambda_ = float(np.clip(self.lambda_ + self.lambda_lr * mean_f, 0.0, self.lambda_max))
+        self._record("train/actor_loss", actor_loss.item())
+        self._record("train/policy_dff", mean_f)
+        self._record("train/lambda", self.lambda_)
+
+    def _reset_timers(self) -> None:
+        self._nn_seconds = 0.0
+        self._nn_wait_seconds = 0.0
+        self._nn_candidate_seconds = 0.0
+        self._step_seconds = 0.0
+        self._steps_timed = 0
+
+
+def _check_args(**kw: Any) -> None:
+    """Refuse bad hyperparameters with a message that names them."""
+    if not kw["beta"] > 0:
+        raise ValueError(f"beta must be > 0, got {kw['beta']}.")
+    if kw["policy_delay"] < 1:
+        raise ValueError(f"policy_delay must be >= 1, got {kw['policy_delay']}.")
+    if kw["cost_kind"] not in ("value", "binary"):
+        raise ValueError(f"cost_kind must be 'value' or 'binary', got {kw['cost_kind']!r}.")
+    if not 0.0 <= kw["dff_gamma"] < 1.0:
+        raise ValueError(f"dff_gamma must be in [0, 1), got {kw['dff_gamma']}.")
+    for name in ("lambda_init", "lambda_lr", "nn_action_weight", "alpha"):
+        if kw[name] < 0:
+            raise ValueError(f"{name} must be >= 0, got {kw[name]}.")
+    if kw["epsilon"] is not None and kw["epsilon"] < 0:
+        raise ValueError(f"epsilon must be >= 0 or None (calibrated), got {kw['epsilon']}.")

@@ -1,0 +1,134 @@
+"""Exactness of the dataset constraint against brute force (DESIGN.md §3, §4)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+
+from sb3_dcrl.common.constraint import DatasetConstraint
+from sb3_dcrl.datasets import OfflineDataset
+
+
+def trajectory_dataset(n: int = 3000, obs_dim: int = 5, action_dim: int = 2, duplicates: int = 200, seed: int = 0):
+    """Random-walk trajectories (consecutive states close, as in real data) with duplicated pairs."""
+    rng = np.random.default_rng(seed)
+    obs = np.cumsum(rng.normal(0, 0.1, (n, obs_dim)), axis=0).astype(np.float32)
+    actions = np.tanh(np.cumsum(rng.normal(0, 0.3, (n, action_dim)), axis=0)).astype(np.float32)
+    dup = rng.integers(0, n, duplicates)
+    obs[-duplicates:], actions[-duplicates:] = obs[dup], actions[dup]
+    timeouts = np.zeros(n, dtype=bool)
+    timeouts[99::100] = True
+    return OfflineDataset(obs, actions, np.zeros(n), np.roll(obs, -1, axis=0), np.zeros(n, dtype=bool), timeouts)
+
+
+def brute_force(constraint: DatasetConstraint, data: OfflineDataset, obs: np.ndarray, actions: np.ndarray):
+    """Float64 distances to every dataset key, recomputed from the definition."""
+    mean = data.observations.astype(np.float64).mean(0)
+    std = np.maximum(data.observations.astype(np.float64).std(0), 1e-3)
+    scaled = constraint.scale_actions(data.actions).astype(np.float64)
+    keys = np.concatenate([constraint.beta * (data.observations - mean) / std, scaled], axis=1)
+    query = np.concatenate([constraint.beta * (obs - mean) / std, constraint.scale_actions(actions)], axis=1)
+    dist = np.sqrt(((query[:, None, :] - keys[None, :, :]) ** 2).sum(-1))
+    return dist.min(1), dist
+
+
+@pytest.mark.parametrize("beta", [0.5, 2.0, 5.0])
+def test_distance_matches_brute_force(beta: float) -> None:
+    data = trajectory_dataset()
+    constraint = DatasetConstraint(data, beta=beta)
+    rng = np.random.default_rng(1)
+    idx = rng.integers(0, len(data), 300)
+    obs = data.observations[idx] + rng.normal(0, 0.05, (300, data.obs_dim)).astype(np.float32)
+    actions = rng.uniform(-1, 1, (300, data.action_dim)).astype(np.float32)
+    expected, all_dist = brute_force(constraint, data, obs, actions)
+    np.testing.assert_allclose(constraint.distance(obs, actions), expected, rtol=1e-5, atol=1e-5)
+    # The nearest action belongs to a key at the minimal distance (ties from duplicates allowed).
+    _, nearest_idx = constraint.query(obs, actions)
+    np.testing.assert_allclose(all_dist[np.arange(300), nearest_idx], expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(constraint.nearest_actions(obs, actions), data.actions[nearest_idx])
+
+
+def test_dataset_pairs_have_zero_distance_and_cost_minus_epsilon() -> None:
+    data = trajectory_dataset()
+    constraint = DatasetConstraint(data, epsilon=0.2)
+    d = constraint.distance(data.observations[:500], data.actions[:500])
+    np.testing.assert_array_equal(d, 0.0)
+    np.testing.assert_allclose(constraint.cost(data.observations[:500], data.actions[:500]), -0.2)
+    np.testing.assert_array_equal(constraint.cost(data.observations[:500], data.actions[:500], kind="binary"), 0.0)
+
+
+@pytest.mark.parametrize("kind", ["value", "binary"])
+def test_cost_signs_and_forms(kind: str) -> None:
+    data = trajectory_dataset()
+    constraint = DatasetConstraint(data, epsilon=0.1, d_max=1.5)
+    rng = np.random.default_rng(2)
+    obs = data.observations[:400]
+    actions = np.clip(data.actions[:400] + rng.normal(0, 0.3, (400, 2)), -1, 1).astype(np.float32)
+    d, _ = brute_force(constraint, data, obs, actions)
+    h = constraint.cost(obs, actions, kind=kind)  # type: ignore[arg-type]
+    if kind == "value":
+        np.testing.assert_allclose(h, np.minimum(d, 1.5) - 0.1, rtol=1e-5, atol=1e-5)
+    else:
+        np.testing.assert_array_equal(h, (d > 0.1).astype(np.float32))
+    # h > 0 is a violation: exactly the pairs farther than epsilon.
+    far = d > 0.1 + 1e-4
+    near = d < 0.1 - 1e-4
+    assert np.all(h[far] > 0) and np.all(h[near] <= 0)
+    assert far.any() and near.any()
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.05, 0.5, 2.0])
+@pytest.mark.parametrize("window", [0, 2])
+def test_distance_at_indices_is_exact(noise: float, window: int) -> None:
+    """The bound-pruned training path equals brute force, for actions near and far from the data."""
+    data = trajectory_dataset(duplicates=300)
+    constraint = DatasetConstraint(data, beta=2.0, neighbour_window=window)
+    rng = np.random.default_rng(3)
+    idx = rng.integers(0, len(data), 256)
+    actions = np.clip(data.actions[idx] + rng.normal(0, noise, (256, 2)), -1, 1).astype(np.float32)
+    dist, nearest = constraint.distance_at_indices(th.as_tensor(idx), th.as_tensor(actions))
+    expected, all_dist = brute_force(constraint, data, data.observations[idx], actions)
+    np.testing.assert_allclose(dist.numpy(), expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(all_dist[np.arange(256), nearest.numpy()], expected, rtol=1e-5, atol=1e-5)
+
+
+def test_action_space_rescaling() -> None:
+    """Keys use actions in [-1, 1]: a dataset in [-2, 2] units is rescaled consistently."""
+    base = trajectory_dataset()
+    data = OfflineDataset(
+        base.observations, base.actions * 2.0, base.rewards, base.next_observations, base.terminals, base.timeouts
+    )
+    space = spaces.Box(-2.0, 2.0, (2,), np.float32)
+    scaled = DatasetConstraint(data, action_space=space, epsilon=0.1)
+    unscaled = DatasetConstraint(base, epsilon=0.1)
+    obs, actions = base.observations[:50], base.actions[:50] + 0.2
+    np.testing.assert_allclose(scaled.distance(obs, actions * 2.0), unscaled.distance(obs, actions), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        scaled.nearest_actions(obs, actions * 2.0), 2.0 * unscaled.nearest_actions(obs, actions), atol=1e-6
+    )
+
+
+def test_epsilon_calibration_is_leave_one_out_percentile() -> None:
+    data = trajectory_dataset(n=800, duplicates=50)
+    constraint = DatasetConstraint(data, epsilon_percentile=75.0)
+    _, all_dist = brute_force(constraint, data, data.observations, data.actions)
+    np.fill_diagonal(all_dist, np.inf)  # leave one out: a duplicate elsewhere still counts at 0
+    expected = np.percentile(all_dist.min(1), 75.0)
+    assert constraint.epsilon == pytest.approx(expected, rel=1e-4, abs=1e-6)
+
+
+def test_bad_input_is_refused() -> None:
+    data = trajectory_dataset(n=300, duplicates=10)
+    with pytest.raises(ValueError, match="beta"):
+        DatasetConstraint(data, beta=0.0)
+    constraint = DatasetConstraint(data)
+    with pytest.raises(ValueError, match="obs have dimension"):
+        constraint.distance(np.zeros((3, 4)), np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="Length mismatch"):
+        constraint.distance(np.zeros((3, 5)), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        constraint.distance(np.full((1, 5), np.nan), np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="cost kind"):
+        constraint.cost(np.zeros((1, 5)), np.zeros((1, 2)), kind="hinge")  # type: ignore[arg-type]

@@ -1,0 +1,157 @@
+"""DCRL_DFG: offline learn(), save/load, callbacks, seeding and clear errors."""
+
+from __future__ import annotations
+
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+
+from sb3_dcrl import DCRL_DFG
+from sb3_dcrl.datasets import DatasetError, OfflineDataset, save_hdf5
+
+SMALL = {"policy_kwargs": {"net_arch": [32, 32]}, "batch_size": 64}
+
+
+def test_learn_save_load_round_trip(tmp_path, pendulum_data, pendulum_env) -> None:
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
+    model.learn(60)
+    assert model.num_timesteps == 60
+    obs, actions = pendulum_data.observations[:20], pendulum_data.actions[:20]
+    predicted, _ = model.predict(obs, deterministic=True)
+    feasibility = model.feasibility(obs, actions)
+    state_feasibility = model.state_feasibility(obs)
+    model.save(tmp_path / "dfg")
+
+    loaded = DCRL_DFG.load(tmp_path / "dfg", env=pendulum_env)
+    assert loaded.replay_buffer is None and loaded.dataset is None  # the dataset is not in the zip
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], predicted)
+    np.testing.assert_array_equal(loaded.feasibility(obs, actions), feasibility)
+    np.testing.assert_array_equal(loaded.state_feasibility(obs), state_feasibility)
+    assert loaded.epsilon_ == pytest.approx(model.epsilon_)
+    # The zip holds no copy of the dataset: far smaller than the data it was trained on.
+    assert os.path.getsize(tmp_path / "dfg.zip") < 400_000
+
+    with pytest.raises(RuntimeError, match="set_dataset"):
+        loaded.learn(10)
+    loaded.set_dataset(pendulum_data)
+    loaded.learn(10, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 70
+
+
+def test_observation_normalisation_is_inside_the_policy(pendulum_data, pendulum_env) -> None:
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
+    extractor = model.actor.features_extractor
+    np.testing.assert_allclose(extractor.obs_mean.numpy(), pendulum_data.observations.mean(0), rtol=1e-5, atol=1e-6)
+    obs = th.as_tensor(pendulum_data.observations)
+    normalised = extractor(obs)
+    np.testing.assert_allclose(normalised.mean(0).numpy(), 0.0, atol=1e-4)
+
+
+def test_callbacks_see_one_step_per_gradient_step(tmp_path, pendulum_data, pendulum_env) -> None:
+    eval_env = gym.make("Pendulum-v1", max_episode_steps=50)
+    eval_callback = EvalCallback(eval_env, eval_freq=20, n_eval_episodes=1, log_path=str(tmp_path), verbose=0)
+    checkpoint = CheckpointCallback(save_freq=25, save_path=str(tmp_path / "ckpt"), name_prefix="dfg")
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
+    model.learn(50, callback=[eval_callback, checkpoint])
+    evaluations = np.load(tmp_path / "evaluations.npz")
+    np.testing.assert_array_equal(evaluations["timesteps"], [20, 40])
+    assert sorted(os.listdir(tmp_path / "ckpt")) == ["dfg_25_steps.zip", "dfg_50_steps.zip"]
+    assert DCRL_DFG.load(tmp_path / "ckpt" / "dfg_50_steps.zip").num_timesteps == 50
+
+
+def test_logger_dumps_every_log_interval(tmp_path, pendulum_data, pendulum_env) -> None:
+    from stable_baselines3.common.logger import configure
+
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(40, log_interval=10)
+    import csv
+
+    with open(tmp_path / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["time/total_timesteps"]) for r in rows] == [10, 20, 30, 40]
+    for key in (
+        "train/critic_loss",
+        "train/dff_loss",
+        "train/actor_loss",
+        "train/lambda",
+        "train/mean_distance",
+        "train/ood_rate",
+    ):
+        assert rows[-1][key] != "", key
+    assert 0.0 <= float(rows[-1]["train/ood_rate"]) <= 1.0
+
+
+@pytest.mark.parametrize("prefetch", [True, False])
+def test_seeding_makes_runs_identical(pendulum_data, pendulum_env, prefetch: bool) -> None:
+    def run() -> list[th.Tensor]:
+        model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=3, prefetch=prefetch, **SMALL)
+        model.learn(30)
+        return [p.detach().clone() for p in model.policy.parameters()]
+
+    first, second = run(), run()
+    for a, b in zip(first, second):
+        th.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_dual_ascent_and_prdc_ablation(pendulum_data, pendulum_env) -> None:
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, lambda_init=0.5, lambda_lr=0.1, **SMALL)
+    model.learn(20)
+    assert model.lambda_ != 0.5 and model.lambda_ >= 0.0
+    prdc = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, lambda_init=0.0, nn_action_weight=1.0, **SMALL)
+    prdc.learn(20)
+    assert prdc.lambda_ == 0.0
+
+
+def test_dataset_from_a_path_and_unknown_path(tmp_path, pendulum_data, pendulum_env) -> None:
+    path = save_hdf5(pendulum_data, tmp_path / "pendulum.hdf5")
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=str(path), **SMALL)
+    assert len(model.dataset) == len(pendulum_data)
+    with pytest.raises(FileNotFoundError, match="not found"):
+        DCRL_DFG("MlpPolicy", pendulum_env, dataset=str(tmp_path / "missing.hdf5"))
+    with pytest.raises(FileNotFoundError, match="Unknown dataset 'no-such-dataset'"):
+        DCRL_DFG("MlpPolicy", pendulum_env, dataset="no-such-dataset")
+
+
+def test_bad_input_gets_a_clear_error(pendulum_data, pendulum_env) -> None:
+    with pytest.raises(ValueError, match="needs dataset="):
+        DCRL_DFG("MlpPolicy", pendulum_env)
+    with pytest.raises(DatasetError, match="Space mismatch: dataset 'observations'"):
+        DCRL_DFG("MlpPolicy", gym.make("MountainCarContinuous-v0"), dataset=pendulum_data)
+    outside = OfflineDataset(
+        pendulum_data.observations,
+        pendulum_data.actions * 10,
+        pendulum_data.rewards,
+        pendulum_data.next_observations,
+        pendulum_data.terminals,
+        pendulum_data.timeouts,
+    )
+    with pytest.raises(DatasetError, match="outside the environment's action space"):
+        DCRL_DFG("MlpPolicy", pendulum_env, dataset=outside)
+    with pytest.raises(ValueError, match="beta"):
+        DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, beta=-1.0)
+    with pytest.raises(ValueError, match="cost_kind"):
+        DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, cost_kind="hinge")  # type: ignore[arg-type]
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **SMALL)
+    with pytest.raises(ValueError, match="actions have dimension"):
+        model.feasibility(pendulum_data.observations[:3], np.zeros((3, 2)))
+
+
+@pytest.mark.parametrize("field", ["observations", "rewards"])
+def test_nan_or_inf_in_the_dataset_is_refused(pendulum_data, field: str) -> None:
+    arrays = pendulum_data.to_dict()
+    arrays[field] = arrays[field].copy()
+    arrays[field][3] = np.inf if field == "rewards" else np.nan
+    with pytest.raises(DatasetError, match=f"'{field}' contains NaN or inf"):
+        OfflineDataset(**arrays)
+
+
+def test_length_mismatch_is_refused(pendulum_data) -> None:
+    arrays = pendulum_data.to_dict()
+    arrays["actions"] = arrays["actions"][:-1]
+    with pytest.raises(DatasetError, match="Length mismatch: field 'actions'"):
+        OfflineDataset(**arrays)
