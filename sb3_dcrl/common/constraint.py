@@ -107,6 +107,9 @@ class DatasetConstraint:
         self.neighbour_window = int(neighbour_window)
         self._episode_id = np.cumsum(np.concatenate([[0], (dataset.terminals | dataset.timeouts)[:-1]])).astype(np.int64)
         self._torch_cache: dict[th.device, tuple[th.Tensor, th.Tensor]] = {}
+        #: counters of :meth:`refine`: queries, and those whose nearest key was not a candidate
+        self.refined_count = 0
+        self.tree_improved_count = 0
 
     # ------------------------------------------------------------------------------------------ keys
     def __len__(self) -> int:
@@ -248,6 +251,8 @@ class DatasetConstraint:
             found = np.isfinite(d) & (d < dist[group])
             dist[group[found]] = d[found]
             nearest[group[found]] = i[found]
+            self.tree_improved_count += int(found.sum())
+        self.refined_count += len(bound)
         return dist, nearest
 
     def _torch_tensors(self, device: th.device) -> tuple[th.Tensor, th.Tensor]:

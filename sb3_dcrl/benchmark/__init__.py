@@ -1,0 +1,1 @@
+"""Reproducible experiments and benchmarks: ``python -m sb3_dcrl.benchmark <experiment> [options]``."""

@@ -1,0 +1,150 @@
+"""Throughput: DCRL_DFG against SB3's TD3, side by side in one process, on the same data and machine.
+
+Both train on the same dataset with the same batch size (256) and networks (256x256). TD3 runs
+SB3's own ``train()`` on a ``ReplayBuffer`` filled with the dataset. DCRL_DFG is first trained for
+``--warmup`` steps (the nearest-neighbour cost depends on how close the policy's actions are to
+the data, so step 0 is not representative), then both are timed in alternating rounds so that
+any drift of the machine's load hits both alike. Reported: gradient steps/s of each and their
+ratio, the share of DCRL_DFG's step time spent on nearest neighbours, the fraction of exact
+queries whose nearest key was not among the candidates (found by the bounded KD-tree search),
+and memory (RSS) against the raw dataset size.
+
+    python -m sb3_dcrl.benchmark throughput --dataset ~/.sb3_dcrl/datasets/hopper-medium-v5.hdf5 --env Hopper-v5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import TD3
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.logger import configure
+
+from sb3_dcrl.datasets.loaders import load_dataset
+from sb3_dcrl.datasets.offline import OfflineDataset
+
+
+def rss_mib(field: str = "VmRSS") -> float:
+    """Resident memory of this process (``VmRSS``) or its peak (``VmHWM``), MiB (Linux)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def fill_replay_buffer(buffer: ReplayBuffer, data: OfflineDataset) -> None:
+    """Copy the dataset into an SB3 ``ReplayBuffer`` (what TD3 samples from)."""
+    n = len(data)
+    buffer.observations[:n, 0] = data.observations
+    buffer.next_observations[:n, 0] = data.next_observations
+    buffer.actions[:n, 0] = data.actions
+    buffer.rewards[:n, 0] = data.rewards
+    buffer.dones[:n, 0] = data.terminals | data.timeouts
+    buffer.timeouts[:n, 0] = data.timeouts & ~data.terminals
+    buffer.pos, buffer.full = n % buffer.buffer_size, n >= buffer.buffer_size
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset", required=True, help="dataset spec (path, registered name, minari:<id>)")
+    parser.add_argument("--env", required=True, help="gymnasium env id matching the dataset")
+    parser.add_argument("--warmup", type=int, default=2000, help="DCRL_DFG steps before timing")
+    parser.add_argument("--steps", type=int, default=500, help="timed gradient steps per round and method")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to measure")
+    parser.add_argument("--no-prefetch", action="store_true", help="also measure DCRL_DFG with prefetch=False")
+    parser.add_argument("--out", type=Path, default=Path("runs/throughput.json"))
+
+
+def main(args: argparse.Namespace) -> None:
+    from sb3_dcrl import DCRL_DFG
+
+    rss_start = rss_mib()
+    data = load_dataset(args.dataset)
+    raw_mib = sum(a.nbytes for a in data.to_dict().values()) / 2**20
+    rss_data = rss_mib()
+    env = gym.make(args.env)
+    print(f"{data}: raw arrays {raw_mib:.0f} MiB")
+
+    setup_start = time.perf_counter()
+    kwargs = {"batch_size": 256, "policy_kwargs": {"net_arch": [256, 256]}, "seed": 0}
+    variants = {"prefetch": DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **kwargs)}  # type: ignore[arg-type]
+    setup_seconds = time.perf_counter() - setup_start
+    rss_dcrl = rss_mib()
+    if args.no_prefetch:
+        variants["inline"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=False, **kwargs)  # type: ignore[arg-type]
+    for model in variants.values():
+        model.set_logger(configure(None, []))
+
+    td3 = TD3("MlpPolicy", env, buffer_size=len(data), batch_size=256, policy_kwargs={"net_arch": [256, 256]}, seed=0)
+    assert td3.replay_buffer is not None
+    fill_replay_buffer(td3.replay_buffer, data)
+    td3.set_logger(configure(None, []))
+    rss_td3 = rss_mib()
+
+    th.set_num_threads(max(args.threads))
+    for model in variants.values():
+        model.learn(args.warmup)
+    td3.train(gradient_steps=200, batch_size=256)
+
+    results: dict = {
+        "dataset": str(args.dataset),
+        "env": args.env,
+        "transitions": len(data),
+        "key_dim": data.obs_dim + data.action_dim,
+        "raw_dataset_mib": raw_mib,
+        "dcrl_setup_seconds": setup_seconds,
+        "rss_mib": {
+            "start": rss_start,
+            "after_dataset": rss_data,
+            "after_dcrl_setup": rss_dcrl,
+            "after_td3_buffer": rss_td3,
+        },
+        "machine": {"cpus": th.get_num_threads(), "platform": platform.platform(), "torch": th.__version__},
+        "runs": {},
+    }
+    for threads in args.threads:
+        th.set_num_threads(threads)
+        timings: dict[str, list[float]] = {"td3": [], **{name: [] for name in variants}}
+        shares: dict[str, list[float]] = {}
+        for _ in range(args.rounds):
+            start = time.perf_counter()
+            td3.train(gradient_steps=args.steps, batch_size=256)
+            timings["td3"].append(args.steps / (time.perf_counter() - start))
+            for name, model in variants.items():
+                model._reset_timers()
+                constraint = model.constraint
+                refined0, improved0 = constraint.refined_count, constraint.tree_improved_count
+                start = time.perf_counter()
+                model.learn(args.steps, reset_num_timesteps=False)
+                timings[name].append(args.steps / (time.perf_counter() - start))
+                step_s = model._step_seconds
+                shares.setdefault(f"{name}_nn_blocking_share", []).append(
+                    (model._nn_wait_seconds + model._nn_candidate_seconds) / step_s
+                )
+                shares.setdefault(f"{name}_nn_compute_share", []).append(
+                    (model._nn_seconds + model._nn_candidate_seconds) / step_s
+                )
+                shares.setdefault(f"{name}_tree_improved_fraction", []).append(
+                    (constraint.tree_improved_count - improved0) / max(1, constraint.refined_count - refined0)
+                )
+        run = {key: float(np.mean(v)) for key, v in shares.items()}
+        for name, values in timings.items():
+            run[f"{name}_steps_per_s"] = float(np.mean(values))
+        for name in variants:
+            run[f"{name}_ratio_to_td3"] = run[f"{name}_steps_per_s"] / run["td3_steps_per_s"]
+        results["runs"][f"threads={threads}"] = run
+        print(f"torch threads {threads}: " + ", ".join(f"{k} {v:.3g}" for k, v in run.items()))
+    results["rss_mib"]["peak"] = rss_mib("VmHWM")
+    results["ood_rate_at_timing"] = float(np.mean(variants["prefetch"]._train_stats.get("train/ood_rate", [float("nan")])))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
+    print(json.dumps(results["rss_mib"], indent=2))
+    print(f"results written to {args.out}")
