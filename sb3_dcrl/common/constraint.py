@@ -30,6 +30,26 @@ CostKind = Literal["value", "binary"]
 STD_FLOOR = 1e-3
 
 
+def set_kdtree_threads(n_threads: int) -> bool:
+    """Set the number of OpenMP threads of pykdtree's queries (its own bundled OpenMP runtime).
+
+    pykdtree parallelises each query over its points with OpenMP. For the small batches of a
+    training step the parallel region costs more than it saves, and on a busy machine OpenMP's
+    spin-waiting threads make a 64-point query up to 100x slower (measured here: 19.7 ms with 2
+    threads against 0.17 ms with 1). Only pykdtree's runtime is changed: torch keeps its threads.
+
+    :return: whether pykdtree's OpenMP runtime was found (``False`` for a build without OpenMP)
+    """
+    from threadpoolctl import ThreadpoolController
+
+    found = False
+    for library in ThreadpoolController().lib_controllers:
+        if library.internal_api == "openmp" and "pykdtree" in str(library.filepath):
+            library.set_num_threads(int(n_threads))
+            found = True
+    return found
+
+
 class DatasetConstraint:
     """Exact nearest-neighbour distance of ``(beta * s_hat, a)`` pairs to a dataset, and the cost ``h``.
 
@@ -52,6 +72,9 @@ class DatasetConstraint:
     :param calibration_samples: number of dataset keys used for the epsilon calibration
     :param seed: seed of the calibration's subsample
     :param leafsize: leaf size of the KD-tree
+    :param kdtree_threads: OpenMP threads of pykdtree's queries (a process-wide setting, see
+        :func:`set_kdtree_threads`); 1 by default, measured fastest for training batches; ``None``
+        leaves it as it is
     """
 
     def __init__(
@@ -67,6 +90,7 @@ class DatasetConstraint:
         calibration_samples: int = 20_000,
         seed: int | None = 0,
         leafsize: int = 16,
+        kdtree_threads: int | None = 1,
     ) -> None:
         if not beta > 0:
             raise ValueError(f"beta must be > 0, got {beta}.")
@@ -76,6 +100,8 @@ class DatasetConstraint:
             raise ValueError(f"epsilon must be finite, got {epsilon}.")
         if neighbour_window < 0:
             raise ValueError(f"neighbour_window must be >= 0, got {neighbour_window}.")
+        if kdtree_threads is not None:
+            set_kdtree_threads(kdtree_threads)
         self.beta = float(beta)
         self.normalize_states = normalize_states
         self.action_space = action_space
