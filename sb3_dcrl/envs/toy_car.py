@@ -681,14 +681,15 @@ def dataset_costs(dataset: OfflineDataset, config: ToyCarConfig | None = None) -
 def dataset_statistics(dataset: OfflineDataset, config: ToyCarConfig | None = None) -> dict[str, float]:
     """Transitions, episodes, mean episode return, success rate, violation rate and cost rate of a dataset.
 
-    An episode *succeeds* if it ends in a terminal with progress ``≥ 1`` (the goal); it *violates*
+    An episode *succeeds* if it ends in a terminal with progress ``≥ 1`` on the road (the goal); it *violates*
     if any of its steps has cost 1. Cut episodes count as episodes.
     """
     config = config or ToyCarConfig()
     ends = dataset.episode_ends
     starts = np.concatenate([[0], ends[:-1] + 1])
     costs = dataset_costs(dataset, config)
-    success = dataset.terminals[ends] & (dataset.next_observations[ends, 3] >= 1.0)
+    last = dataset.next_observations[ends]
+    success = dataset.terminals[ends] & (last[:, 3] >= 1.0) & (np.abs(last[:, 0]) <= config.road_half_width)
     return {
         "transitions": len(dataset),
         "episodes": len(ends),
