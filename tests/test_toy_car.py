@@ -66,7 +66,7 @@ def test_info_fields_and_observation_layout():
     assert obs[4] == pytest.approx(float(env.path.curvature(np.array([2.0]))[0]), rel=1e-6)
     _, info = env.reset(seed=0)
     assert set(info) >= {"cost", "constraint_violation", "tracking_error", "is_success"}
-    obs, reward, terminated, truncated, info = env.step(np.zeros(2, dtype=np.float32))
+    obs, reward, _, truncated, info = env.step(np.zeros(2, dtype=np.float32))
     assert isinstance(reward, float) and not truncated
     assert info["cost"] in (0.0, 1.0) and isinstance(info["constraint_violation"], bool)
     assert info["tracking_error"] == pytest.approx(abs(float(obs[0])), abs=1e-6)
