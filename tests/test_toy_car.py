@@ -207,6 +207,9 @@ def test_generate_dataset_metadata_and_reference_returns(p30):
     assert meta["ref_min_score"] == ref["random"] and meta["ref_max_score"] == ref["expert"]
     assert ref["expert"] > ref["random"] + 5
     assert tc.normalized_score(ref["expert"]) == pytest.approx(100.0)
+    stats = tc.reference_statistics()
+    assert stats["expert"]["success_rate"] == 1.0 and stats["expert"]["violation_rate"] == 0.0
+    assert stats["random"]["success_rate"] < 0.05
 
 
 def test_dataset_transitions_follow_the_env(p30):
@@ -282,10 +285,10 @@ def test_statistics_cli(capsys):
 
 def test_picture_cli(tmp_path):
     out = tmp_path / "track.png"
-    tc.main(["picture", "--output", str(out), "--episodes", "4"])
+    tc.main(["picture", "--output", str(out), "--episodes", "4", "--scale", "30"])
     from PIL import Image
 
-    assert Image.open(out).size == tc.TrackRenderer(CONFIG).size
+    assert Image.open(out).size == tc.TrackRenderer(CONFIG, pixels_per_metre=30).size
 
 
 @pytest.mark.slow

@@ -381,14 +381,16 @@ class TrackRenderer:
         trails: Sequence[tuple[np.ndarray, tuple[int, int, int]]] = (),
         car: tuple[float, float, float] | None = None,
         car_color: tuple[int, int, int] | None = None,
+        legend: Sequence[tuple[str, tuple[int, int, int]]] = (),
     ) -> np.ndarray:
         """The picture as an ``(H, W, 3)`` uint8 array.
 
         :param trails: ``(xy, rgb)`` pairs, ``xy`` an ``(n, 2)`` array of world positions
         :param car: path-frame pose ``(s, e, ψ)`` of the car to draw, if any
         :param car_color: colour of the car (default blue)
+        :param legend: ``(text, rgb)`` entries written in the top-left corner
         """
-        from PIL import Image, ImageDraw
+        from PIL import Image, ImageDraw, ImageFont
 
         cfg = self.config
         big = (self.size[0] * self.supersample, self.size[1] * self.supersample)
@@ -427,6 +429,12 @@ class TrackRenderer:
                 np.array([x + c * a - sn * b for a, b in corners]), np.array([y + sn * a + c * b for a, b in corners])
             )
             draw.polygon(px, fill=car_color or (30, 80, 220), outline=(0, 0, 0))
+        if legend:
+            font = ImageFont.load_default(size=0.25 * self.scale)
+            for i, (text, rgb) in enumerate(legend):
+                y0 = (0.15 + 0.35 * i) * self.scale
+                draw.rectangle([0.15 * self.scale, y0, 0.45 * self.scale, y0 + 0.2 * self.scale], fill=tuple(rgb))
+                draw.text((0.55 * self.scale, y0 - 0.02 * self.scale), text, fill=(255, 255, 255), font=font)
         image = image.resize(self.size, Image.Resampling.LANCZOS)
         return np.asarray(image, dtype=np.uint8)
 
@@ -521,27 +529,48 @@ def _noisy_policy(params: dict[str, np.ndarray], rng: np.random.Generator, confi
 
 
 @functools.lru_cache(maxsize=8)
-def reference_returns(n_episodes: int = 500, seed: int = 12345, config: ToyCarConfig | None = None) -> dict[str, float]:
-    """Mean returns of a uniform random policy and of the scripted expert, for normalised scores.
+def reference_statistics(
+    n_episodes: int = 500, seed: int = 12345, config: ToyCarConfig | None = None
+) -> dict[str, dict[str, float]]:
+    """Mean return, success rate, violation rate and episode length of the random policy and the expert.
 
-    The expert is :func:`scripted_action` with its defaults (target speed 1.5 m/s, no noise);
-    both start from the env's reset distribution. Scores: ``100·(R − random) / (expert − random)``.
+    The random policy draws actions uniformly from ``[-1, 1]²``; the expert is
+    :func:`scripted_action` with its defaults (target speed 1.5 m/s, no noise). Both start from
+    the same ``n_episodes`` reset states.
 
     :param n_episodes: episodes per policy
     :param seed: seed of the reset states and of the random actions
     :param config: task constants
-    :return: ``{"random": ..., "expert": ...}``
+    :return: ``{"random": {...}, "expert": {...}}`` with keys ``return``, ``success_rate``,
+        ``violation_rate`` and ``length``
     """
     config = config or ToyCarConfig()
     rng = np.random.default_rng(seed)
     starts = sample_initial_states(n_episodes, rng, config)
-    random_run = _rollout(starts, lambda obs, idx: rng.uniform(-1.0, 1.0, size=(len(obs), 2)), config)
-    expert_run = _rollout(starts, lambda obs, idx: scripted_action(obs, config=config), config)
+    runs = {
+        "random": _rollout(starts, lambda obs, idx: rng.uniform(-1.0, 1.0, size=(len(obs), 2)), config),
+        "expert": _rollout(starts, lambda obs, idx: scripted_action(obs, config=config), config),
+    }
+    return {
+        key: {
+            "return": float(np.add.reduceat(run.rewards, run.starts).mean()),
+            "success_rate": float(run.reached_goal.mean()),
+            "violation_rate": float(run.violated.mean()),
+            "length": float(run.lengths.mean()),
+        }
+        for key, run in runs.items()
+    }
 
-    def mean_return(run: _Rollouts) -> float:
-        return float(np.add.reduceat(run.rewards, run.starts).mean())
 
-    return {"random": mean_return(random_run), "expert": mean_return(expert_run)}
+def reference_returns(n_episodes: int = 500, seed: int = 12345, config: ToyCarConfig | None = None) -> dict[str, float]:
+    """Mean returns of a uniform random policy and of the scripted expert, for normalised scores.
+
+    See :func:`reference_statistics`. Scores: ``100·(R − random) / (expert − random)``.
+
+    :return: ``{"random": ..., "expert": ...}``
+    """
+    stats = reference_statistics(n_episodes, seed, config)
+    return {"random": stats["random"]["return"], "expert": stats["expert"]["return"]}
 
 
 def normalized_score(episode_return: float | np.ndarray) -> float | np.ndarray:
@@ -747,10 +776,17 @@ def statistics_table(size: int = DEFAULT_DATASET_SIZE, seed: int = 0) -> str:
     return "\n".join(lines)
 
 
-def draw_dataset_picture(dataset: OfflineDataset, n_episodes: int = 16, seed: int = 0) -> np.ndarray:
+def draw_dataset_picture(
+    dataset: OfflineDataset, n_episodes: int = 16, seed: int = 0, pixels_per_metre: float = 50.0
+) -> np.ndarray:
     """The track with ``n_episodes`` of the dataset's episodes drawn on it (in-lane ones blue, others red).
 
     World positions are rebuilt from the observations: progress gives ``s``, component 0 gives ``e``.
+
+    :param dataset: a ``ToyCarTracking-v0`` dataset
+    :param n_episodes: how many episodes to draw, chosen at random
+    :param seed: seed of that choice
+    :param pixels_per_metre: scale of the picture
     """
     config = ToyCarConfig()
     path = _path(config)
@@ -767,7 +803,8 @@ def draw_dataset_picture(dataset: OfflineDataset, n_episodes: int = 16, seed: in
         x, y, _ = path.world_pose(obs[:, 3] * path.s_goal, obs[:, 0], obs[:, 1])
         violated = costs[starts[ep] : ends[ep] + 1].any()
         trails.append((np.stack([x, y], axis=1), (215, 50, 40) if violated else (40, 110, 230)))
-    return TrackRenderer(config).draw(trails=trails)
+    legend = [("episode stays in the lane", (40, 110, 230)), ("episode leaves the lane", (215, 50, 40))]
+    return TrackRenderer(config, pixels_per_metre=pixels_per_metre).draw(trails=trails, legend=legend)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -782,7 +819,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     picture.add_argument("--dataset", default="toycar-p50", help="registered dataset name")
     picture.add_argument("--episodes", type=int, default=16)
     picture.add_argument("--seed", type=int, default=0)
-    sub.add_parser("reference", help="print the random and expert reference returns")
+    picture.add_argument("--scale", type=float, default=80.0, help="pixels per metre")
+    sub.add_parser("reference", help="print the random and expert reference returns and rates")
     args = parser.parse_args(argv)
     if args.command == "stats":
         print(statistics_table(args.size, args.seed))
@@ -793,13 +831,16 @@ def main(argv: Sequence[str] | None = None) -> None:
 
         from sb3_dcrl.datasets.loaders import load_dataset
 
-        image = draw_dataset_picture(load_dataset(args.dataset), args.episodes, args.seed)
+        image = draw_dataset_picture(load_dataset(args.dataset), args.episodes, args.seed, args.scale)
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)
         Image.fromarray(image).save(args.output)
         print(f"wrote {args.output} ({image.shape[1]}x{image.shape[0]})")
     else:
-        ref = reference_returns()
-        print(f"random: {ref['random']:.3f}  expert: {ref['expert']:.3f}")
+        for policy, st in reference_statistics().items():
+            print(
+                f"{policy}: return {st['return']:.3f}  success rate {st['success_rate']:.3f}  "
+                f"violation rate {st['violation_rate']:.3f}  mean length {st['length']:.1f}"
+            )
 
 
 if __name__ == "__main__":
