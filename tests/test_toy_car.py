@@ -296,3 +296,13 @@ def test_generate_100k_transitions_in_a_few_seconds():
     start = time.perf_counter()
     tc.generate_dataset(100_000, 0.5, seed=0)
     assert time.perf_counter() - start < 5.0
+
+
+def test_evaluate_policy_with_the_expert_and_a_random_policy():
+    expert = tc.evaluate_policy(tc.scripted_action, n_episodes=40, seed=3)
+    assert expert["success_rate"] == 1.0 and expert["violation_rate"] == 0.0
+    assert expert["normalized_score"] == pytest.approx(100.0, abs=3.0)
+    assert len(expert["observations"]) == len(expert["actions"]) == pytest.approx(40 * expert["length"])
+    rng = np.random.default_rng(0)
+    random = tc.evaluate_policy(lambda obs: rng.uniform(-1, 1, (len(obs), 2)), n_episodes=40, seed=3)
+    assert random["normalized_score"] < 20.0 and random["violation_rate"] > 0.5

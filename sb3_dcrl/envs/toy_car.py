@@ -37,7 +37,7 @@ import argparse
 import dataclasses
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -577,6 +577,45 @@ def normalized_score(episode_return: float | np.ndarray) -> float | np.ndarray:
     """``100·(R − random) / (expert − random)`` with :func:`reference_returns`."""
     ref = reference_returns()
     return 100.0 * (np.asarray(episode_return) - ref["random"]) / (ref["expert"] - ref["random"])
+
+
+def evaluate_policy(
+    policy: Callable[[np.ndarray], np.ndarray],
+    n_episodes: int = 50,
+    seed: int = 0,
+    config: ToyCarConfig | None = None,
+) -> dict[str, Any]:
+    """Run ``n_episodes`` of the task at once with a batch policy and summarise them.
+
+    The episodes are those of ``ToyCarTrackingEnv`` (same reset distribution, dynamics, reward and
+    200-step limit) but all cars drive in parallel, so a policy is called once per time step with
+    the observations of every car still running. ``policy`` is, for example,
+    ``lambda obs: model.predict(obs, deterministic=True)[0]``.
+
+    :param policy: maps ``(n, 5)`` observations to ``(n, 2)`` actions
+    :param n_episodes: number of episodes
+    :param seed: seed of the reset states
+    :param config: task constants
+    :return: ``return``, ``normalized_score``, ``success_rate``, ``violation_rate`` (episodes with a
+        step outside the lane), ``cost_rate`` (steps outside the lane), ``length`` (means over
+        episodes), plus ``observations`` and ``actions``: every pair the policy visited
+    """
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}.")
+    config = config or ToyCarConfig()
+    rng = np.random.default_rng(seed)
+    run = _rollout(sample_initial_states(n_episodes, rng, config), lambda obs, idx: policy(obs), config)
+    returns = np.add.reduceat(run.rewards, run.starts)
+    return {
+        "return": float(returns.mean()),
+        "normalized_score": float(normalized_score(returns.mean())),
+        "success_rate": float(run.reached_goal.mean()),
+        "violation_rate": float(run.violated.mean()),
+        "cost_rate": float(run.costs.mean()),
+        "length": float(run.lengths.mean()),
+        "observations": observe(run.states, config),
+        "actions": run.actions.astype(np.float32),
+    }
 
 
 # ---------------------------------------------------------------------------------------------- datasets
