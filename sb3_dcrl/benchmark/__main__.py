@@ -1,0 +1,34 @@
+"""``python -m sb3_dcrl.benchmark <experiment> [options]``: run one of the package's experiments.
+
+``python -m sb3_dcrl.benchmark --list`` prints the experiments; ``<experiment> --help`` their options.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from collections.abc import Sequence
+
+#: experiment name -> ``"module:function"``; the function takes the remaining command-line arguments.
+EXPERIMENTS: dict[str, str] = {
+    "toycar-zones": "sb3_dcrl.benchmark.toycar:zones_main",
+    "toycar-composition": "sb3_dcrl.benchmark.toycar:composition_main",
+}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Dispatch to the experiment named by the first argument (modules are imported lazily)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "--list"):
+        print(__doc__.strip())
+        print("\nexperiments:\n  " + "\n  ".join(sorted(EXPERIMENTS)))
+        return
+    name = args[0]
+    if name not in EXPERIMENTS:
+        raise SystemExit(f"Unknown experiment {name!r}; choose one of: {', '.join(sorted(EXPERIMENTS))}.")
+    module_name, function = EXPERIMENTS[name].split(":")
+    getattr(importlib.import_module(module_name), function)(args[1:])
+
+
+if __name__ == "__main__":
+    main()

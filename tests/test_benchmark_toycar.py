@@ -1,0 +1,111 @@
+"""Tests of the toy car experiments (sb3_dcrl.benchmark.toycar) and the benchmark dispatcher."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sb3_dcrl.benchmark import __main__ as bench_main
+from sb3_dcrl.benchmark import toycar as bt
+from sb3_dcrl.common.constraint import DatasetConstraint
+from sb3_dcrl.envs import toy_car
+
+
+@pytest.fixture(scope="module")
+def small_data():
+    return toy_car.generate_dataset(4000, positive_fraction=0.5, seed=0)
+
+
+def brute_force_auroc(id_scores, ood_scores):
+    diff = np.asarray(ood_scores)[:, None] - np.asarray(id_scores)[None, :]
+    return float(np.mean((diff > 0) + 0.5 * (diff == 0)))
+
+
+def test_auroc_matches_the_pairwise_definition():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        a = rng.integers(0, 6, 40).astype(float)  # many ties
+        b = rng.integers(2, 9, 30).astype(float)
+        assert bt.auroc(a, b) == pytest.approx(brute_force_auroc(a, b))
+    assert bt.auroc([0, 1], [2, 3]) == 1.0 and bt.auroc([2, 3], [0, 1]) == 0.0 and bt.auroc([1, 1], [1]) == 0.5
+    with pytest.raises(ValueError, match="both ID and OOD"):
+        bt.auroc([], [1.0])
+
+
+def test_labelled_pairs_respect_the_exact_distance(small_data):
+    constraint = DatasetConstraint(small_data)
+    pairs = bt.labelled_pairs(small_data, constraint, n_per_class=200, seed=1)
+    assert pairs["ood"].sum() == 200 and (~pairs["ood"]).sum() == 200
+    d = constraint.distance(pairs["observations"], pairs["actions"])
+    np.testing.assert_allclose(d, pairs["distance"], rtol=1e-5)
+    assert np.all(d[~pairs["ood"]] <= constraint.epsilon) and np.all(d[pairs["ood"]] > 2 * constraint.epsilon)
+    assert 0 < pairs["state_noise"].mean() < 1
+    # the exact key distance separates them perfectly, by construction
+    assert bt.auroc(d[~pairs["ood"]], d[pairs["ood"]]) == 1.0
+
+
+def test_raw_distance_is_zero_on_dataset_pairs(small_data):
+    score = bt.raw_distance_scorer(small_data)
+    np.testing.assert_allclose(score(small_data.observations[:50], small_data.actions[:50]), 0.0, atol=1e-6)
+    assert np.all(score(small_data.observations[:50], -small_data.actions[:50] + 0.5) >= 0)
+
+
+def test_q_ensemble_disagreement_is_a_finite_spread(small_data):
+    score = bt.train_q_ensemble(small_data, toy_car.scripted_action, n_members=3, steps=20)
+    s = score(small_data.observations[:100], small_data.actions[:100])
+    assert s.shape == (100,) and np.all(np.isfinite(s)) and np.all(s > 0)
+
+
+def test_behavior_cloning_imitates_a_clean_expert():
+    data = toy_car.generate_dataset(4000, positive_fraction=1.0, seed=0, noise=0.0)
+    bc = bt.BehaviorCloning(data, seed=0)
+    before = np.mean((bc.predict(data.observations) - data.actions) ** 2)
+    bc.learn(200)
+    after = np.mean((bc.predict(data.observations) - data.actions) ** 2)
+    assert after < 0.3 * before
+
+
+def test_composition_case_bc_and_table(tmp_path):
+    record = bt.run_composition_case(0.5, False, seed=0, algo="bc", steps=50, eval_episodes=5, dataset_size=3000)
+    assert record["dataset"] == "toycar-p50-nogoal" and record["algo"] == "bc"
+    for key in ("success_rate", "violation_rate", "return", "ood_rate", "normalized_score"):
+        assert np.isfinite(record[key])
+    table = bt.composition_table([record, {**record, "seed": 1}])
+    assert "| toycar-p50-nogoal | BC | 2 |" in table
+    bt.plot_composition([record], tmp_path / "c.png")
+    assert (tmp_path / "c.png").stat().st_size > 1000
+
+
+def test_run_composition_reuses_finished_runs(tmp_path, monkeypatch):
+    calls = []
+
+    def fake(kwargs):
+        calls.append(kwargs)
+        return {**kwargs, "dataset": "toycar-p10", "success_rate": 1.0}
+
+    monkeypatch.setattr(bt, "_run_case", fake)
+    results = tmp_path / "runs.jsonl"
+    first = bt.run_composition([0.1], [True], [0, 1], ["bc"], steps=10, results=results)
+    second = bt.run_composition([0.1], [True], [0, 1, 2], ["bc"], steps=10, results=results)
+    assert len(first) == 2 and len(second) == 3 and len(calls) == 3
+    assert len(results.read_text().splitlines()) == 3 and json.loads(results.read_text().splitlines()[0])["seed"] == 0
+
+
+def test_dispatcher_lists_and_rejects(capsys):
+    bench_main.main(["--list"])
+    out = capsys.readouterr().out
+    assert "toycar-zones" in out and "toycar-composition" in out
+    with pytest.raises(SystemExit, match="Unknown experiment"):
+        bench_main.main(["no-such-experiment"])
+
+
+def test_zones_end_to_end_tiny(tmp_path):
+    summary = bt.run_zones(
+        "toycar-p50", steps=30, q_steps=20, n_pairs=100, eval_episodes=3, output=tmp_path / "z.png", progress_bar=False
+    )
+    assert (tmp_path / "z.png").stat().st_size > 10_000 and (tmp_path / "z.json").exists()
+    for name in ("dff", "raw_distance", "q_ensemble_std"):
+        assert 0.0 <= summary["auroc"][name]["all"] <= 1.0
+    assert "AUROC" in bt.zones_report(summary)
