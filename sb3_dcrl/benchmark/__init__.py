@@ -1,1 +1,1 @@
-"""Reproducible experiments and benchmarks: ``python -m sb3_dcrl.benchmark <experiment> [options]``."""
+"""Reproducible benchmark runs (DESIGN.md §2)."""

@@ -136,3 +136,10 @@ def main(args: argparse.Namespace) -> None:
         )
     (args.out / "results.json").write_text(json.dumps(results, indent=2))
     print(f"results written to {args.out / 'results.json'}")
+
+
+def cli(argv: list[str] | None = None) -> None:
+    """Command-line entry point: ``python -m sb3_dcrl.benchmark learning-check [options]``."""
+    parser = argparse.ArgumentParser(prog="python -m sb3_dcrl.benchmark learning-check", description=__doc__)
+    add_arguments(parser)
+    main(parser.parse_args(argv))

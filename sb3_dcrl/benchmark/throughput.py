@@ -148,3 +148,10 @@ def main(args: argparse.Namespace) -> None:
     args.out.write_text(json.dumps(results, indent=2))
     print(json.dumps(results["rss_mib"], indent=2))
     print(f"results written to {args.out}")
+
+
+def cli(argv: list[str] | None = None) -> None:
+    """Command-line entry point: ``python -m sb3_dcrl.benchmark throughput [options]``."""
+    parser = argparse.ArgumentParser(prog="python -m sb3_dcrl.benchmark throughput", description=__doc__)
+    add_arguments(parser)
+    main(parser.parse_args(argv))
