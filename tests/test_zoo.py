@@ -1,0 +1,305 @@
+"""RL-Zoo entry points (``zoo_plugins``): train, enjoy, record_video, optimize and plots through the CLI.
+
+The runs use the shipped ``hyperparams/dcrl_dfg.yml`` with small networks and batches
+(``-params``) so that the whole file takes about a minute and a half on the 2-core machine.
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rl_zoo3")
+pytest.importorskip("optuna")
+
+import sb3_dcrl  # noqa: E402
+from sb3_dcrl import DCRL_DFG  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV_ID = "ToyCarTracking-v0"
+#: Small networks and batches: the point is the plumbing, not the policy.
+FAST = ["-params", "batch_size:64", "policy_kwargs:dict(net_arch=[64, 64])"]
+TRAIN_STEPS, EVAL_FREQ, SAVE_FREQ, EVAL_EPISODES = 300, 100, 150, 3
+
+#: Run rl-zoo3's enjoy with every way of loading or indexing a dataset disabled: a loaded model
+#: must predict without one.
+ENJOY_WITHOUT_DATASET = """
+import sys
+import sb3_dcrl.common.offline as offline
+
+def refuse(*args, **kwargs):
+    raise AssertionError("enjoy tried to load a dataset or build its replay buffer")
+
+offline.load_dataset = refuse
+offline.DatasetConstraint = refuse
+offline.DatasetConstraintReplayBuffer = refuse
+from zoo_plugins.enjoy import main
+
+sys.argv = ["enjoy", *sys.argv[1:]]
+main()
+"""
+
+#: Count the curves that rl-zoo3's plot_train draws (it only calls plt.show()).
+PLOT_TRAIN = """
+import sys
+import matplotlib
+matplotlib.use("Agg")
+from matplotlib import pyplot as plt
+from rl_zoo3.plots.plot_train import plot_train
+
+sys.argv = ["plot_train", *sys.argv[1:]]
+plot_train()
+print("curves:", sum(len(axes.lines) for axes in plt.gcf().axes))
+"""
+
+
+def run(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run ``python <args>`` from ``cwd`` with the package importable; fail with its output if it fails."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), MPLBACKEND="Agg")
+    env["OMP_NUM_THREADS"] = "1"
+    result = subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert result.returncode == 0, f"{' '.join(args)} exited {result.returncode}\n{result.stdout[-4000:]}\n{result.stderr[-4000:]}"
+    return result
+
+
+def train_args(log_folder: Path, *extra: str) -> list[str]:
+    return [
+        "-m",
+        "zoo_plugins.train",
+        "--algo",
+        "dcrl_dfg",
+        "--env",
+        ENV_ID,
+        "--conf-file",
+        str(ROOT / "hyperparams" / "dcrl_dfg.yml"),
+        "-f",
+        str(log_folder),
+        "--num-threads",
+        "1",
+        "--seed",
+        "0",
+        *extra,
+    ]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, str]:
+    """One short training run with evaluation, checkpoints, tensorboard and the progress bar."""
+    root = tmp_path_factory.mktemp("zoo")
+    logs, tb = root / "logs", root / "tb"
+    args = train_args(logs, "-n", str(TRAIN_STEPS), "--eval-freq", str(EVAL_FREQ), "--eval-episodes", str(EVAL_EPISODES))
+    args += ["--save-freq", str(SAVE_FREQ), "-tb", str(tb), "-P", "--log-interval", "100", *FAST]
+    result = run(args, cwd=root)
+    return logs, tb, result.stdout
+
+
+def test_register_adds_algorithms_and_samplers() -> None:
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+    from rl_zoo3.utils import ALGOS
+
+    from zoo_plugins import register
+
+    algos = register()
+    assert ALGOS["dcrl_dfg"] is DCRL_DFG and "dcrl_dfg" in HYPERPARAMS_SAMPLER and "dcrl_dfg" in HYPERPARAMS_CONVERTER
+    # dcrl_dfi appears exactly when the package exports it.
+    assert ("dcrl_dfi" in algos) == hasattr(sb3_dcrl, "DCRL_DFI")
+    assert "ToyCarTracking-v0" in __import__("gymnasium").envs.registry
+
+
+def test_train_writes_zoo_files(trained: tuple[Path, Path, str]) -> None:
+    logs, tb, stdout = trained
+    run_dir = logs / "dcrl_dfg" / f"{ENV_ID}_1"
+    assert (run_dir / f"{ENV_ID}.zip").is_file() and (run_dir / "best_model.zip").is_file()
+    for step in range(SAVE_FREQ, TRAIN_STEPS + 1, SAVE_FREQ):
+        assert (run_dir / f"rl_model_{step}_steps.zip").is_file()
+
+    config = yaml.load((run_dir / ENV_ID / "config.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert config["dataset"] == "toycar-p50" and config["batch_size"] == 64
+    args = yaml.load((run_dir / ENV_ID / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert args["algo"] == "dcrl_dfg" and args["n_timesteps"] == TRAIN_STEPS and args["eval_freq"] == EVAL_FREQ
+
+    # Evaluations every EVAL_FREQ gradient steps (not divided by n_envs, no env steps counted).
+    evaluations = np.load(run_dir / "evaluations.npz")
+    np.testing.assert_array_equal(evaluations["timesteps"], np.arange(EVAL_FREQ, TRAIN_STEPS + 1, EVAL_FREQ))
+    assert evaluations["results"].shape == (TRAIN_STEPS // EVAL_FREQ, EVAL_EPISODES)
+    assert np.isfinite(evaluations["results"]).all()
+    # The run's Monitor file holds the evaluation episodes (the training env is never stepped).
+    monitor_rows = (run_dir / "0.monitor.csv").read_text().strip().splitlines()[2:]
+    assert len(monitor_rows) == evaluations["results"].size
+
+    assert f"{TRAIN_STEPS}/{TRAIN_STEPS}" in stdout  # the -P progress bar counted gradient steps
+    assert stdout.count("critic_loss") == TRAIN_STEPS // 100  # --log-interval 100: one dump per 100 gradient steps
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (run_tb,) = (tb / ENV_ID).iterdir()
+    assert run_tb.name.startswith("DCRL_DFG")
+    events = EventAccumulator(str(run_tb))
+    events.Reload()
+    scalars = events.Tags()["scalars"]
+    assert {"train/critic_loss", "train/dff_loss", "eval/mean_reward"} <= set(scalars)
+    assert [event.step for event in events.Scalars("eval/mean_reward")] == list(range(EVAL_FREQ, TRAIN_STEPS + 1, EVAL_FREQ))
+
+    # The saved zip holds neither the dataset nor a replay buffer.
+    model = DCRL_DFG.load(run_dir / f"{ENV_ID}.zip")
+    assert model.replay_buffer is None and model.dataset is None
+
+
+def test_enjoy_loads_without_dataset_and_reports_returns(trained: tuple[Path, Path, str]) -> None:
+    logs, _, _ = trained
+    result = run(
+        ["-c", ENJOY_WITHOUT_DATASET, "--algo", "dcrl_dfg", "--env", ENV_ID, "-f", str(logs), "-n", "300", "--no-render"],
+        cwd=logs,
+    )
+    returns = [float(value) for value in re.findall(r"Episode Reward: (-?[\d.]+)", result.stdout)]
+    # ToyCarTracking-v0 episodes last at most 200 steps: 300 steps finish at least one.
+    assert len(returns) >= 1 and np.isfinite(returns).all()
+    mean = float(re.search(r"Mean reward: (-?[\d.]+)", result.stdout).group(1))  # type: ignore[union-attr]
+    assert mean == pytest.approx(np.mean(returns), abs=0.01)
+
+
+def test_record_video(trained: tuple[Path, Path, str]) -> None:
+    pytest.importorskip("moviepy")
+    logs, _, _ = trained
+    videos = logs / "videos"
+    run(["-m", "zoo_plugins.record_video", "--algo", "dcrl_dfg", "--env", ENV_ID, "-f", str(logs), "-n", "50", "-o", str(videos)], cwd=logs)
+    (video,) = videos.glob("*.mp4")
+    assert video.stat().st_size > 1000
+
+
+def test_plots_on_offline_logs(trained: tuple[Path, Path, str]) -> None:
+    pytest.importorskip("seaborn")
+    pytest.importorskip("scipy")
+    logs, _, _ = trained
+    # plot_train draws the evaluation episodes of the run's Monitor file.
+    result = run(["-c", PLOT_TRAIN, "-a", "dcrl_dfg", "-e", ENV_ID, "-f", str(logs), "-x", "episodes", "-w", "3"], cwd=logs)
+    assert "curves: 1" in result.stdout
+    # all_plots aggregates evaluations.npz, with gradient steps on the x-axis.
+    output = logs / "all_plots"
+    run(["-m", "rl_zoo3.plots.all_plots", "-a", "dcrl_dfg", "-e", ENV_ID, "-f", str(logs), "--no-display", "-o", str(output)], cwd=logs)
+    import pickle
+
+    with open(f"{output}.pkl", "rb") as file:
+        results = pickle.load(file)
+    (curve,) = results[ENV_ID].values()
+    np.testing.assert_array_equal(curve["timesteps"], np.arange(EVAL_FREQ, TRAIN_STEPS + 1, EVAL_FREQ))
+    assert np.isfinite(curve["mean"]).all()
+
+
+def test_optimize_two_trials(tmp_path: Path) -> None:
+    pytest.importorskip("pandas")  # optuna writes the report with trials_dataframe()
+    logs, trials = tmp_path / "logs", tmp_path / "trials"
+    args = train_args(logs, "-n", "100", "--eval-episodes", "2", "-optimize", "--n-trials", "2", "--n-jobs", "1")
+    args += ["--sampler", "random", "--pruner", "none", "--n-evaluations", "1", "--no-optim-plots"]
+    args += ["--optimization-log-path", str(trials), *FAST]
+    run(args, cwd=tmp_path)
+
+    import pandas as pd
+
+    (report,) = (logs / "dcrl_dfg").glob(f"report_{ENV_ID}_2-trials-100-random-none_*.csv")
+    frame = pd.read_csv(report)
+    assert len(frame) == 2 and (frame["state"] == "COMPLETE").all() and np.isfinite(frame["value"]).all()
+    for name in ("beta", "epsilon_percentile", "alpha", "lambda_init", "lambda_lr", "learning_rate"):
+        assert f"params_{name}" in frame.columns
+    assert frame["params_beta"].nunique() == 2  # two different samples
+    assert (logs / "dcrl_dfg").glob(f"report_{ENV_ID}_*.pkl")
+    for number in (0, 1):
+        evaluations = np.load(trials / f"trial_{number}" / "evaluations.npz")
+        assert evaluations["timesteps"].tolist() == [100]
+
+
+def _train_in_process(monkeypatch: pytest.MonkeyPatch, log_folder: Path, env_id: str, *extra: str) -> None:
+    from zoo_plugins.train import main
+
+    args = ["--algo", "dcrl_dfg", "--env", env_id, "--conf-file", str(ROOT / "hyperparams" / "dcrl_dfg.yml")]
+    monkeypatch.setattr(sys, "argv", ["train", *args, "-f", str(log_folder), "-n", "10", *extra])
+    main()
+
+
+def test_missing_dataset_names_make_command(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from sb3_dcrl.datasets.registry import register_dataset
+
+    monkeypatch.setenv("SB3_DCRL_DATA", str(tmp_path / "data"))
+    register_dataset("zoo-test-missing", filename="zoo-test-missing.hdf5", make_command="python -m build_it --out x.hdf5")
+    with pytest.raises(SystemExit) as info:
+        _train_in_process(monkeypatch, tmp_path / "logs", ENV_ID, "-params", "dataset:'zoo-test-missing'")
+    message = str(info.value.code)
+    assert "zoo-test-missing" in message and "python -m build_it --out x.hdf5" in message
+    assert not (tmp_path / "logs").exists()  # stopped before any log folder was made
+
+
+def test_missing_locomotion_dataset_names_make_command(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    pytest.importorskip("sb3_dcrl.datasets.locomotion")
+    monkeypatch.setenv("SB3_DCRL_DATA", str(tmp_path / "data"))
+    with pytest.raises(SystemExit) as info:
+        _train_in_process(monkeypatch, tmp_path / "logs", "Hopper-v5")
+    message = str(info.value.code)
+    assert "hopper-medium-v5" in message and "python -m sb3_dcrl.datasets make --env Hopper-v5" in message
+
+
+@pytest.mark.parametrize(
+    ("params", "match"),
+    [
+        (["n_envs:4"], "n_envs=4"),
+        (["noise_type:'normal'", "noise_std:0.1"], "noise_type: there is no exploration"),
+        (["normalize:True"], "normalize: the policy normalises states"),
+        (["buffer_size:1000"], "buffer_size: the dataset is the replay buffer"),
+    ],
+)
+def test_online_only_keys_are_refused(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, params: list[str], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        _train_in_process(monkeypatch, tmp_path / "logs", ENV_ID, "-params", *params)
+    assert not (tmp_path / "logs").exists()
+
+
+@pytest.mark.parametrize("algo", ["dcrl_dfg", "dcrl_dfi"])
+def test_hyperparams_files(algo: str) -> None:
+    """Every entry names a dataset and passes only arguments of the algorithm (checked once it exists)."""
+    entries = yaml.safe_load((ROOT / "hyperparams" / f"{algo}.yml").read_text())
+    assert {"ToyCarTracking-v0", "Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5"} <= set(entries)
+    assert entries["ToyCarTracking-v0"]["dataset"] == "toycar-p50"
+    assert entries["Hopper-v5"]["dataset"] == "hopper-medium-v5"
+    algo_class = getattr(sb3_dcrl, {"dcrl_dfg": "DCRL_DFG", "dcrl_dfi": "DCRL_DFI"}[algo], None)
+    for env_id, entry in entries.items():
+        assert isinstance(entry["dataset"], str) and entry["policy"] == "MlpPolicy" and int(entry["n_timesteps"]) > 0
+        if algo_class is not None:
+            accepted = set(inspect.signature(algo_class.__init__).parameters)
+            unknown = set(entry) - accepted - {"n_timesteps"}
+            assert not unknown, f"{algo}.yml, {env_id}: not arguments of {algo_class.__name__}: {sorted(unknown)}"
+
+
+def test_dfg_sampler_space() -> None:
+    import optuna
+
+    from zoo_plugins.hyperparams_opt import convert_dcrl_dfg_params, sample_dcrl_dfg_params
+
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    accepted = set(inspect.signature(DCRL_DFG.__init__).parameters)
+    for _ in range(20):
+        trial = study.ask()
+        params = sample_dcrl_dfg_params(trial, 2, 1, {})
+        study.tell(trial, 0.0)
+        assert set(params) <= accepted and params["epsilon"] is None
+        assert 0.5 <= params["beta"] <= 8.0 and 50.0 <= params["epsilon_percentile"] <= 99.0
+        assert 1e-5 <= params["learning_rate"] <= 1e-3 and params["lambda_lr"] in (0.0, 1e-4, 1e-3, 1e-2)
+        # --trial-id: the converter rebuilds the same arguments from the stored params.
+        assert convert_dcrl_dfg_params(study.trials[-1].params) == params
+
+
+def test_dfi_trains_through_the_zoo(tmp_path: Path) -> None:
+    if not hasattr(sb3_dcrl, "DCRL_DFI"):
+        pytest.skip("sb3_dcrl.DCRL_DFI does not exist yet")
+    logs = tmp_path / "logs"
+    args = ["-m", "zoo_plugins.train", "--algo", "dcrl_dfi", "--env", ENV_ID, "--conf-file", str(ROOT / "hyperparams" / "dcrl_dfi.yml")]
+    run([*args, "-f", str(logs), "-n", "200", "--eval-freq", "100", "--eval-episodes", "2", "--num-threads", "1", *FAST], cwd=tmp_path)
+    run_dir = logs / "dcrl_dfi" / f"{ENV_ID}_1"
+    assert (run_dir / f"{ENV_ID}.zip").is_file()
+    assert np.load(run_dir / "evaluations.npz")["timesteps"].tolist() == [100, 200]

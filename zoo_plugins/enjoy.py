@@ -1,0 +1,23 @@
+"""``python -m zoo_plugins.enjoy``: rl-zoo3's ``enjoy`` with the DCRL algorithms registered.
+
+Takes every argument of ``python -m rl_zoo3.enjoy``. The trained zip is loaded without any dataset
+(``load()`` builds no replay buffer), so no dataset file is needed to watch or evaluate a policy::
+
+    python -m zoo_plugins.enjoy --algo dcrl_dfg --env ToyCarTracking-v0 -f logs/ -n 300 --no-render
+"""
+
+from __future__ import annotations
+
+from zoo_plugins import register
+
+
+def main() -> None:
+    """Register the algorithms, then run rl-zoo3's ``enjoy()``."""
+    register()
+    import rl_zoo3.enjoy
+
+    rl_zoo3.enjoy.enjoy()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,33 @@
+"""``python -m zoo_plugins.train``: rl-zoo3's ``train`` with the DCRL algorithms registered.
+
+Takes every argument of ``python -m rl_zoo3.train``; ``--algo dcrl_dfg`` (and ``dcrl_dfi``) train
+offline on the yml entry's ``dataset:``, with ``n_timesteps`` counting gradient steps. For example::
+
+    python -m zoo_plugins.train --algo dcrl_dfg --env ToyCarTracking-v0 \
+        --conf-file hyperparams/dcrl_dfg.yml -n 500 -f logs/
+"""
+
+from __future__ import annotations
+
+import sys
+
+from zoo_plugins import register
+from zoo_plugins.exp_manager import DatasetUnavailableError, OfflineExperimentManager
+
+
+def main() -> None:
+    """Register the algorithms, then run rl-zoo3's ``train()`` with :class:`OfflineExperimentManager`."""
+    register()
+    import rl_zoo3.train
+
+    # train() looks ExperimentManager up in its module's namespace when it runs.
+    rl_zoo3.train.ExperimentManager = OfflineExperimentManager  # type: ignore[misc]
+    try:
+        rl_zoo3.train.train()
+    except DatasetUnavailableError as exc:
+        # A missing dataset is a usage error, not a crash: print its message (with the make command).
+        sys.exit(f"error: {exc}")
+
+
+if __name__ == "__main__":
+    main()
