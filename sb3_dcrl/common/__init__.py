@@ -1,0 +1,1 @@
+"""Parts shared by both DCRL algorithms (DESIGN.md §2)."""
