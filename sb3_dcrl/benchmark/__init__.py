@@ -1,0 +1,1 @@
+"""Reproducible benchmark runs (DESIGN.md §2)."""
