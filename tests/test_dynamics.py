@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -10,6 +12,7 @@ from gymnasium import spaces
 from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
+from sb3_dcrl.benchmark.dynamics_fit import SMALL_ENSEMBLE, LinearSystem
 from sb3_dcrl.common.dynamics import EnsembleDynamicsModel
 from sb3_dcrl.common.rollout_buffer import ModelRolloutBuffer
 from sb3_dcrl.common.termination import (
@@ -23,26 +26,8 @@ from sb3_dcrl.common.termination import (
 )
 from sb3_dcrl.datasets import OfflineDataset
 
-OBS_DIM, ACT_DIM = 4, 2
-NOISE_STD = 0.05
-SMALL = {"n_members": 5, "n_elites": 3, "hidden_sizes": (64, 64), "device": "cpu"}
-
-
-class LinearSystem:
-    """s' = A s + B a + N(0, NOISE_STD²), r = c·s."""
-
-    def __init__(self, seed: int = 0) -> None:
-        rng = np.random.default_rng(seed)
-        self.A = np.eye(OBS_DIM) + 0.1 * rng.normal(size=(OBS_DIM, OBS_DIM))
-        self.B = 0.5 * rng.normal(size=(OBS_DIM, ACT_DIM))
-        self.c = rng.normal(size=OBS_DIM)
-
-    def sample(self, n: int, seed: int) -> OfflineDataset:
-        rng = np.random.default_rng(seed)
-        obs = rng.normal(size=(n, OBS_DIM))
-        actions = rng.uniform(-1, 1, size=(n, ACT_DIM))
-        next_obs = obs @ self.A.T + actions @ self.B.T + NOISE_STD * rng.normal(size=(n, OBS_DIM))
-        return OfflineDataset(obs, actions, obs @ self.c, next_obs, np.zeros(n), np.zeros(n))
+OBS_DIM, ACT_DIM = LinearSystem.obs_dim, LinearSystem.action_dim
+SMALL = {**SMALL_ENSEMBLE, "device": "cpu"}
 
 
 @pytest.fixture(scope="module")
@@ -51,29 +36,33 @@ def system() -> LinearSystem:
 
 
 @pytest.fixture(scope="module")
-def fitted(system: LinearSystem) -> tuple[EnsembleDynamicsModel, dict, OfflineDataset]:
-    th.set_num_threads(1)
+def fitted(system: LinearSystem) -> Iterator[tuple[EnsembleDynamicsModel, dict, OfflineDataset]]:
+    """The setting of ``python -m sb3_dcrl.benchmark.dynamics_fit --linear``."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)  # the machine's cores are shared; small nets gain nothing from more
     data = system.sample(3000, seed=1)
     model = EnsembleDynamicsModel(OBS_DIM, ACT_DIM, **SMALL)
     th.manual_seed(0)
     stats = model.fit(data, max_epochs=300, progress_bar=False)
-    return model, stats, data
+    yield model, stats, data
+    th.set_num_threads(threads)
 
 
 # ---------------------------------------------------------------------------------------------- model
 def test_learns_linear_system(system: LinearSystem, fitted: tuple) -> None:
-    """Measured: elite hold-out MSE 0.0022 on [Δs, r], against a noise floor of
-    4 · 0.05² / 5 = 0.002 and a target variance of about 1 (predicting the mean)."""
+    """Measured (``python -m sb3_dcrl.benchmark.dynamics_fit --linear``): elite hold-out MSE
+    0.00195 on [Δs, r] against a noise floor of 4 · 0.05² / 5 = 0.002, and an MSE of 9e-5 of
+    the deterministic next state against the noise-free one; the targets have variance ≈ 1."""
     model, stats, _ = fitted
     assert stats["stopped_early"]
-    assert stats["elite_holdout_mse"] < 0.004
+    assert stats["elite_holdout_mse"] < 0.0025
     test = system.sample(1000, seed=2)
     next_obs, rewards, terminals, _ = model.step(test.observations, test.actions, deterministic=True)
-    expected_next = test.observations @ system.A.T + test.actions @ system.B.T  # noise-free mean
+    expected_next = system.mean_next(test.observations, test.actions)
     assert next_obs.shape == (1000, OBS_DIM) and next_obs.dtype == np.float32
     assert rewards.shape == (1000,) and terminals.shape == (1000,) and terminals.dtype == bool
-    assert np.mean((next_obs - expected_next) ** 2) < 1e-3  # far below the noise variance 0.0025
-    assert np.mean((rewards - test.rewards) ** 2) < 1e-3
+    assert np.mean((next_obs - expected_next) ** 2) < 3e-4  # far below the noise variance 0.0025
+    assert np.mean((rewards - test.rewards) ** 2) < 3e-4
     assert not terminals.any()  # no termination rule: never terminate
 
 
@@ -82,7 +71,7 @@ def test_stochastic_step_matches_noise(system: LinearSystem, fitted: tuple) -> N
     test = system.sample(2000, seed=3)
     th.manual_seed(1)
     next_obs, _, _, info = model.step(test.observations, test.actions)
-    residual = next_obs - (test.observations @ system.A.T + test.actions @ system.B.T)
+    residual = next_obs - system.mean_next(test.observations, test.actions)
     # Samples carry the learned aleatoric noise: its std is close to the true 0.05 per dimension.
     assert 0.035 < residual.std() < 0.07
     assert set(np.unique(info["member"])) <= set(model.elite_indices.tolist())
@@ -90,9 +79,10 @@ def test_stochastic_step_matches_noise(system: LinearSystem, fitted: tuple) -> N
 
 
 def test_uncertainty_where_data(system: LinearSystem, fitted: tuple) -> None:
-    """The ensemble disagreement is small on the data and grows away from it; the aleatoric
-    std (MOPO's penalty) is calibrated on the data (true per-dim std 0.05, norm over 4 state
-    dims and the noise-free reward ≈ 0.1)."""
+    """The ensemble disagreement is small on the data and grows away from it (measured 0.019
+    near, 0.196 far); the aleatoric std (MOPO's penalty) is calibrated on the data (measured
+    0.129 against the true norm 0.1 over 4 state dims with std 0.05 and the noise-free reward).
+    Off the data it does *not* grow on this system (measured 0.020 far): see docs/dynamics.md."""
     model, _, _ = fitted
     rng = np.random.default_rng(4)
     near = rng.normal(size=(500, OBS_DIM))

@@ -8,6 +8,7 @@ behavior policy plus Gaussian action noise (or a uniform random policy when no p
     python -m sb3_dcrl.benchmark.dynamics_fit --env-id Hopper-v5 \\
         --policy /path/to/sac_hopper.zip --n-transitions 50000 --noise 0.2 --output result.json
     python -m sb3_dcrl.benchmark.dynamics_fit --dataset /path/to/hopper-medium.hdf5
+    python -m sb3_dcrl.benchmark.dynamics_fit --linear   # the known linear system of the tests
 """
 
 from __future__ import annotations
@@ -25,6 +26,70 @@ from tqdm.auto import tqdm
 
 from sb3_dcrl.common.dynamics import EnsembleDynamicsModel
 from sb3_dcrl.datasets import OfflineDataset, load_dataset, save_hdf5, save_npz
+
+
+class LinearSystem:
+    """A known linear system ``s' = A s + B a + N(0, noise_std²)``, ``r = c·s`` (4 states, 2 actions).
+
+    States are drawn from N(0, I), actions from U(-1, 1); ``A = I + 0.1·N(0, 1)``, ``B = 0.5·N(0, 1)``.
+    """
+
+    obs_dim, action_dim = 4, 2
+
+    def __init__(self, seed: int = 0, noise_std: float = 0.05) -> None:
+        rng = np.random.default_rng(seed)
+        self.noise_std = noise_std
+        self.A = np.eye(self.obs_dim) + 0.1 * rng.normal(size=(self.obs_dim, self.obs_dim))
+        self.B = 0.5 * rng.normal(size=(self.obs_dim, self.action_dim))
+        self.c = rng.normal(size=self.obs_dim)
+
+    def mean_next(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """The noise-free next state."""
+        return obs @ self.A.T + actions @ self.B.T
+
+    def sample(self, n: int, seed: int) -> OfflineDataset:
+        """``n`` transitions from random states and actions."""
+        rng = np.random.default_rng(seed)
+        obs = rng.normal(size=(n, self.obs_dim))
+        actions = rng.uniform(-1, 1, size=(n, self.action_dim))
+        next_obs = self.mean_next(obs, actions) + self.noise_std * rng.normal(size=(n, self.obs_dim))
+        return OfflineDataset(obs, actions, obs @ self.c, next_obs, np.zeros(n), np.zeros(n))
+
+
+#: The small ensemble of the tests and of ``--linear`` (fast on CPU).
+SMALL_ENSEMBLE = {"n_members": 5, "n_elites": 3, "hidden_sizes": (64, 64)}
+
+
+def linear_check(n: int = 3000, seed: int = 0, progress_bar: bool = True) -> dict[str, Any]:
+    """Fit the small ensemble on ``n`` transitions of :class:`LinearSystem`; errors and uncertainties.
+
+    Same setting as ``tests/test_dynamics.py``: data seed 1, torch seed ``seed``, test seed 2;
+    uncertainty at 500 states near the data (N(0, I)) and far from it (radius 8).
+    """
+    system = LinearSystem()
+    data = system.sample(n, seed=1)
+    model = EnsembleDynamicsModel(system.obs_dim, system.action_dim, **SMALL_ENSEMBLE, device="cpu")  # type: ignore[arg-type]
+    th.manual_seed(seed)
+    stats = model.fit(data, max_epochs=300, progress_bar=progress_bar)
+    test = system.sample(1000, seed=2)
+    next_obs, rewards, _, _ = model.step(test.observations, test.actions, deterministic=True)
+    rng = np.random.default_rng(4)
+    near = rng.normal(size=(500, system.obs_dim))
+    far = near / np.linalg.norm(near, axis=1, keepdims=True) * 8.0
+    actions = rng.uniform(-1, 1, size=(500, system.action_dim))
+    _, _, _, info_near = model.step(near, actions, deterministic=True)
+    _, _, _, info_far = model.step(far, actions, deterministic=True)
+    stats.pop("history")
+    return {
+        **stats,
+        "noise_floor_mse": system.obs_dim * system.noise_std**2 / (system.obs_dim + 1),
+        "test_next_obs_mse_vs_noise_free": float(np.mean((next_obs - system.mean_next(test.observations, test.actions)) ** 2)),
+        "test_reward_mse": float(np.mean((rewards - test.rewards) ** 2)),
+        "penalty_near": float(info_near["penalty"].mean()),
+        "penalty_far": float(info_far["penalty"].mean()),
+        "disagreement_near": float(info_near["disagreement"].mean()),
+        "disagreement_far": float(info_far["disagreement"].mean()),
+    }
 
 
 def collect(
@@ -148,11 +213,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", help="also write the results to this JSON file")
+    parser.add_argument("--subset", type=int, help="fit on the first SUBSET transitions only")
+    parser.add_argument("--linear", action="store_true", help="run the linear-system check instead")
     parser.add_argument("--no-progress-bar", action="store_true")
     args = parser.parse_args(argv)
 
     th.set_num_threads(args.threads)
     progress_bar = not args.no_progress_bar
+    result: dict[str, Any] = {"arguments": vars(args)}
+    if args.linear:
+        result.update(linear_check(seed=args.seed, progress_bar=progress_bar))
+        return _report(result, args.output)
     if args.dataset is not None:
         dataset = load_dataset(args.dataset)
         env_id = dataset.metadata.get("env_id", args.env_id)
@@ -164,12 +235,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if args.save_dataset:
             save = save_npz if args.save_dataset.endswith(".npz") else save_hdf5
             save(dataset, args.save_dataset, overwrite=True)
-    result: dict[str, Any] = {"env_id": env_id, "seed": args.seed, "arguments": vars(args)}
+    if args.subset is not None:
+        dataset = dataset.subset(slice(0, args.subset))
+    result["env_id"] = env_id
     result.update(measure(dataset, env_id, args.max_epochs, args.step_batch, args.device, args.seed, progress_bar))
+    return _report(result, args.output)
+
+
+def _report(result: dict[str, Any], output: str | None) -> dict[str, Any]:
     text = json.dumps(result, indent=2)
     print(text)
-    if args.output:
-        with open(args.output, "w") as file:
+    if output:
+        with open(output, "w") as file:
             file.write(text + "\n")
     return result
 
