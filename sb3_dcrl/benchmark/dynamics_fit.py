@@ -177,6 +177,7 @@ def measure(
         timings.append(time.perf_counter() - start)
     # Agreement of the predicted terminations with the dataset's on these (mostly training) pairs.
     term_agreement = float(np.mean(terminals == dataset.terminals[idx]))
+    _, _, terminals_det, _ = model.step(obs, actions, deterministic=True)
     history = stats.pop("history")
     return {
         "dataset": repr(dataset),
@@ -194,6 +195,7 @@ def measure(
         "step_terminal_rate": float(terminals.mean()),
         "dataset_terminal_rate": float(dataset.terminals[idx].mean()),
         "step_terminal_agreement": term_agreement,
+        "step_terminal_rate_deterministic": float(terminals_det.mean()),
     }
 
 

@@ -1,1 +1,0 @@
-"""Parts shared by both DCRL algorithms (DESIGN.md §2)."""
