@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from typing import Any
 
@@ -170,11 +171,12 @@ def measure(
     idx = np.random.default_rng(seed).integers(len(dataset), size=step_batch)
     obs, actions = dataset.observations[idx], dataset.actions[idx]
     model.step(obs[:256], actions[:256])  # warm-up
-    timings = []
+    timings, cpu_timings = [], []
     for _ in range(3):
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         _, _, terminals, info = model.step(obs, actions)
         timings.append(time.perf_counter() - start)
+        cpu_timings.append(time.process_time() - cpu_start)
     # Agreement of the predicted terminations with the dataset's on these (mostly training) pairs.
     term_agreement = float(np.mean(terminals == dataset.terminals[idx]))
     _, _, terminals_det, _ = model.step(obs, actions, deterministic=True)
@@ -190,6 +192,9 @@ def measure(
         "step_batch": step_batch,
         "step_time_s": min(timings),
         "step_transitions_per_s": step_batch / min(timings),
+        "step_cpu_time_s": min(cpu_timings),
+        "step_transitions_per_cpu_s": step_batch / min(cpu_timings),
+        "load_average_1min": os.getloadavg()[0],
         "step_penalty_mean": float(info["penalty"].mean()),
         "step_disagreement_mean": float(info["disagreement"].mean()),
         "step_terminal_rate": float(terminals.mean()),

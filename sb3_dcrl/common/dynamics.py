@@ -312,7 +312,9 @@ class EnsembleDynamicsModel(nn.Module):
         :param logger: optional SB3 logger; ``dynamics/*`` values are recorded and dumped per epoch
         :return: training statistics: ``epochs``, ``stopped_early``, ``holdout_mse`` (best per
             member), ``elite_indices``, ``elite_holdout_mse`` (mean over elites), ``train_loss``
-            (last epoch), ``train_size``, ``holdout_size``, ``time_s``, ``time_per_epoch_s`` and
+            (last epoch), ``train_size``, ``holdout_size``, ``time_s`` and ``time_per_epoch_s``
+            (wall clock), ``cpu_time_s`` and ``cpu_time_per_epoch_s`` (process CPU time, all
+            threads: on a shared machine it measures the work, not the queueing) and
             ``history`` (per-epoch ``train_loss`` and mean ``holdout_mse`` of all members)
         """
         if not isinstance(dataset, OfflineDataset):
@@ -359,7 +361,7 @@ class EnsembleDynamicsModel(nn.Module):
         best_state = {name: p.detach().clone() for name, p in self._member_parameters()}
         history: dict[str, list[float]] = {"train_loss": [], "holdout_mse": []}
         epochs_since_update, epoch, train_loss = 0, 0, float("nan")
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         n_batches = math.ceil(train_size / batch_size)
 
         with tqdm(total=max_epochs, desc="Fitting dynamics", unit="epoch", disable=not progress_bar) as pbar:
@@ -404,7 +406,7 @@ class EnsembleDynamicsModel(nn.Module):
         self.holdout_mse.copy_(best_mse)
         self.elite_indices.copy_(th.argsort(best_mse)[: self.n_elites])
         self.fitted.fill_(True)
-        elapsed = time.perf_counter() - start
+        elapsed, cpu_elapsed = time.perf_counter() - start, time.process_time() - cpu_start
         return {
             "epochs": epoch,
             "stopped_early": epochs_since_update >= max_epochs_since_update,
@@ -416,6 +418,8 @@ class EnsembleDynamicsModel(nn.Module):
             "holdout_size": holdout_size,
             "time_s": elapsed,
             "time_per_epoch_s": elapsed / max(epoch, 1),
+            "cpu_time_s": cpu_elapsed,
+            "cpu_time_per_epoch_s": cpu_elapsed / max(epoch, 1),
             "history": history,
         }
 
