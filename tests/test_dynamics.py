@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.logger import configure
 from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
@@ -30,22 +31,29 @@ OBS_DIM, ACT_DIM = LinearSystem.obs_dim, LinearSystem.action_dim
 SMALL = {**SMALL_ENSEMBLE, "device": "cpu"}
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread() -> Iterator[None]:
+    """Small nets gain nothing from more threads, and on a busy machine 2 threads of tiny
+    matmuls made test_early_stopping 8x slower than 1 (60 s against 7.6 s); restore it afterwards."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def system() -> LinearSystem:
     return LinearSystem()
 
 
 @pytest.fixture(scope="module")
-def fitted(system: LinearSystem) -> Iterator[tuple[EnsembleDynamicsModel, dict, OfflineDataset]]:
+def fitted(system: LinearSystem) -> tuple[EnsembleDynamicsModel, dict, OfflineDataset]:
     """The setting of ``python -m sb3_dcrl.benchmark.dynamics_fit --linear``."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)  # the machine's cores are shared; small nets gain nothing from more
     data = system.sample(3000, seed=1)
     model = EnsembleDynamicsModel(OBS_DIM, ACT_DIM, **SMALL)
     th.manual_seed(0)
     stats = model.fit(data, max_epochs=300, progress_bar=False)
-    yield model, stats, data
-    th.set_num_threads(threads)
+    return model, stats, data
 
 
 # ---------------------------------------------------------------------------------------------- model
@@ -126,8 +134,16 @@ def test_early_stopping(system: LinearSystem) -> None:
     assert stats["stopped_early"]
     assert 4 <= stats["epochs"] < 1000
     assert len(stats["history"]["holdout_mse"]) == stats["epochs"]
-    capped = EnsembleDynamicsModel(OBS_DIM, ACT_DIM, **SMALL).fit(data, max_epochs=2, progress_bar=False)
+
+
+def test_fit_cap_and_logger(system: LinearSystem, tmp_path) -> None:
+    data = system.sample(300, seed=6)
+    logger = configure(str(tmp_path), ["csv"])
+    capped = EnsembleDynamicsModel(OBS_DIM, ACT_DIM, **SMALL).fit(data, max_epochs=2, progress_bar=False, logger=logger)
     assert capped["epochs"] == 2 and not capped["stopped_early"]
+    logger.close()
+    rows = (tmp_path / "progress.csv").read_text().strip().splitlines()
+    assert "dynamics/holdout_mse" in rows[0] and len(rows) == 3  # header + one row per epoch
 
 
 def test_torch_in_torch_out(fitted: tuple) -> None:
