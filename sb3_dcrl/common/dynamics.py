@@ -210,8 +210,9 @@ class EnsembleDynamicsModel(nn.Module):
         self.optimizer = self._make_optimizer()
 
     def _make_optimizer(self) -> th.optim.Optimizer:
-        # The fused Adam kernel was about 10% faster per training step than the default
-        # (foreach) one on the project's 2-core CPU; fall back where it is unsupported.
+        # The fused Adam kernel was faster per training step than the default (foreach) one on
+        # the project's 2-core CPU (52-67 ms against 58-73 ms, default net, batch 256, 1 thread,
+        # busy machine); fall back where it is unsupported.
         try:
             return th.optim.Adam(self.parameters(), lr=self.learning_rate, fused=True)
         except (RuntimeError, ValueError, TypeError):
@@ -333,6 +334,8 @@ class EnsembleDynamicsModel(nn.Module):
                 f"batch_size, max_holdout and max_epochs_since_update must be >= 1, "
                 f"got {batch_size}, {max_holdout}, {max_epochs_since_update}."
             )
+        if improvement_threshold < 0:
+            raise ValueError(f"improvement_threshold must be >= 0, got {improvement_threshold}.")
         n = len(dataset)
         holdout_size = max(1, min(int(n * holdout_ratio), max_holdout))
         train_size = n - holdout_size
