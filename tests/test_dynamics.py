@@ -50,8 +50,8 @@ def system() -> LinearSystem:
 def fitted(system: LinearSystem) -> tuple[EnsembleDynamicsModel, dict, OfflineDataset]:
     """The setting of ``python -m sb3_dcrl.benchmark.dynamics_fit --linear``."""
     data = system.sample(3000, seed=1)
-    model = EnsembleDynamicsModel(OBS_DIM, ACT_DIM, **SMALL)
     th.manual_seed(0)
+    model = EnsembleDynamicsModel(OBS_DIM, ACT_DIM, **SMALL)
     stats = model.fit(data, max_epochs=300, progress_bar=False)
     return model, stats, data
 
@@ -59,7 +59,7 @@ def fitted(system: LinearSystem) -> tuple[EnsembleDynamicsModel, dict, OfflineDa
 # ---------------------------------------------------------------------------------------------- model
 def test_learns_linear_system(system: LinearSystem, fitted: tuple) -> None:
     """Measured (``python -m sb3_dcrl.benchmark.dynamics_fit --linear``): elite hold-out MSE
-    0.00195 on [Δs, r] against a noise floor of 4 · 0.05² / 5 = 0.002, and an MSE of 9e-5 of
+    0.00198 on [Δs, r] against a noise floor of 4 · 0.05² / 5 = 0.002, and an MSE of 7.8e-5 of
     the deterministic next state against the noise-free one; the targets have variance ≈ 1."""
     model, stats, _ = fitted
     assert stats["stopped_early"]
@@ -87,10 +87,10 @@ def test_stochastic_step_matches_noise(system: LinearSystem, fitted: tuple) -> N
 
 
 def test_uncertainty_where_data(system: LinearSystem, fitted: tuple) -> None:
-    """The ensemble disagreement is small on the data and grows away from it (measured 0.019
-    near, 0.196 far); the aleatoric std (MOPO's penalty) is calibrated on the data (measured
-    0.129 against the true norm 0.1 over 4 state dims with std 0.05 and the noise-free reward).
-    Off the data it does *not* grow on this system (measured 0.020 far): see docs/dynamics.md."""
+    """The ensemble disagreement is small on the data and grows away from it (measured 0.018
+    near, 0.227 far); the aleatoric std (MOPO's penalty) is calibrated on the data (measured
+    0.117 against the true norm 0.1 over 4 state dims with std 0.05 and the noise-free reward).
+    Off the data it does *not* grow on this system (measured 0.021 far): see docs/dynamics.md."""
     model, _, _ = fitted
     rng = np.random.default_rng(4)
     near = rng.normal(size=(500, OBS_DIM))

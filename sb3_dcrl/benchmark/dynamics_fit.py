@@ -69,8 +69,8 @@ def linear_check(n: int = 3000, seed: int = 0, progress_bar: bool = True) -> dic
     """
     system = LinearSystem()
     data = system.sample(n, seed=1)
-    model = EnsembleDynamicsModel(system.obs_dim, system.action_dim, **SMALL_ENSEMBLE, device="cpu")  # type: ignore[arg-type]
     th.manual_seed(seed)
+    model = EnsembleDynamicsModel(system.obs_dim, system.action_dim, **SMALL_ENSEMBLE, device="cpu")  # type: ignore[arg-type]
     stats = model.fit(data, max_epochs=300, progress_bar=progress_bar)
     test = system.sample(1000, seed=2)
     next_obs, rewards, _, _ = model.step(test.observations, test.actions, deterministic=True)
