@@ -132,3 +132,19 @@ def test_bad_input_is_refused() -> None:
         constraint.distance(np.full((1, 5), np.nan), np.zeros((1, 2)))
     with pytest.raises(ValueError, match="cost kind"):
         constraint.cost(np.zeros((1, 5)), np.zeros((1, 2)), kind="hinge")  # type: ignore[arg-type]
+
+
+def test_candidate_bounds_at_off_dataset_states_are_exact() -> None:
+    """Model states near a dataset state: candidates around it bound the search, the result is exact."""
+    data = trajectory_dataset()
+    constraint = DatasetConstraint(data)
+    rng = np.random.default_rng(4)
+    idx = rng.integers(0, len(data), 200)
+    obs = (data.observations[idx] + rng.normal(0, 0.05, (200, data.obs_dim))).astype(np.float32)
+    actions = np.clip(data.actions[idx] + rng.normal(0, 0.1, (200, 2)), -1, 1).astype(np.float32)
+    dist, nearest = constraint.refine(
+        *constraint.candidate_bounds(th.as_tensor(idx), th.as_tensor(actions), obs=th.as_tensor(obs))
+    )
+    expected, all_dist = brute_force(constraint, data, obs, actions)
+    np.testing.assert_allclose(dist, expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(all_dist[np.arange(200), nearest], expected, rtol=1e-5, atol=1e-5)

@@ -14,8 +14,8 @@ from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_f
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_dcrl.benchmark.dynamics_fit import SMALL_ENSEMBLE, LinearSystem
+from sb3_dcrl.common.buffers import ModelRolloutBuffer
 from sb3_dcrl.common.dynamics import EnsembleDynamicsModel
-from sb3_dcrl.common.rollout_buffer import ModelRolloutBuffer
 from sb3_dcrl.common.termination import (
     ant_v5_termination,
     hopper_v5_termination,

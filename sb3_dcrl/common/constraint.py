@@ -67,7 +67,7 @@ class DatasetConstraint:
     :param epsilon_percentile: percentile used by the calibration (default 90)
     :param d_max: distances are clipped at ``d_max`` in the value form of the cost; ``None`` uses the
         diameter of the action box, ``2 * sqrt(action_dim)``, which no pair at a dataset state exceeds
-    :param neighbour_window: dataset pairs ``i - w .. i + w`` of the same episode are used as candidates
+    :param neighbour_window: dataset pairs ``i - w .. i + w`` are used as candidates
         (upper bounds) for a query at dataset state ``i``; 0 uses only the pair itself
     :param calibration_samples: number of dataset keys used for the epsilon calibration
     :param seed: seed of the calibration's subsample
@@ -129,10 +129,9 @@ class DatasetConstraint:
         self.epsilon_percentile = float(epsilon_percentile)
         self.epsilon = float(epsilon) if epsilon is not None else self.calibrate_epsilon(calibration_samples, seed)
 
-        # Candidate pairs for queries at dataset states: trajectory neighbours of the same episode.
+        # Candidate pairs for queries at (or near) dataset states: their trajectory neighbours.
         self.neighbour_window = int(neighbour_window)
-        self._episode_id = np.cumsum(np.concatenate([[0], (dataset.terminals | dataset.timeouts)[:-1]])).astype(np.int64)
-        self._torch_cache: dict[th.device, tuple[th.Tensor, th.Tensor]] = {}
+        self._torch_cache: dict[th.device, tuple[th.Tensor, th.Tensor, th.Tensor]] = {}
         #: counters of :meth:`refine`: queries, and those whose nearest key was not a candidate
         self.refined_count = 0
         self.tree_improved_count = 0
@@ -226,7 +225,7 @@ class DatasetConstraint:
     ) -> tuple[th.Tensor, th.Tensor]:
         """Exact distance of ``(s_i, a)`` for dataset states ``s_i`` given by index, with actions in ``[-1, 1]``.
 
-        Exactness: the candidates (the pair itself and its trajectory neighbours of the same episode)
+        Exactness: the candidates (the pair itself and its neighbours in the dataset's order)
         give an upper bound ``U`` that a dataset key attains, so ``d <= U``. The KD-tree is queried
         with ``distance_upper_bound >= U`` (queries are grouped by bound, so that each group gets a
         tight one); it returns the nearest key closer than its bound, if any. Hence ``d = min(tree, U)``.
@@ -243,19 +242,34 @@ class DatasetConstraint:
         return th.as_tensor(dist, device=device), th.as_tensor(nearest, device=device)
 
     def candidate_bounds(
-        self, state_indices: th.Tensor, scaled_actions: th.Tensor
+        self, state_indices: th.Tensor, scaled_actions: th.Tensor, obs: th.Tensor | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Query keys, the candidate upper bound ``U`` and the candidate attaining it (numpy arrays)."""
+        """Query keys, the candidate upper bound ``U`` and the candidate attaining it (numpy arrays).
+
+        Candidates are the dataset keys ``i - w .. i + w`` around each ``state_indices[i]``. Any dataset
+        key bounds the distance from above, so the bound is valid for any query; it is tight when the
+        query is near those keys (a dataset state and its trajectory neighbours, or a model state
+        predicted from them).
+
+        :param state_indices: ``(B,)`` dataset indices: the query states (when ``obs`` is ``None``)
+            and the centres of the candidate windows
+        :param scaled_actions: ``(B, action_dim)`` query actions in ``[-1, 1]``
+        :param obs: ``(B, obs_dim)`` query states in the environment's units, when they are not the
+            dataset states ``state_indices`` (e.g. model states)
+        """
         device = scaled_actions.device
-        keys_t, episode_t = self._torch_tensors(device)
+        keys_t, mean_t, std_t = self._torch_tensors(device)
         idx = state_indices.to(device=device, dtype=th.long)
         with th.no_grad():
             offsets = th.arange(-self.neighbour_window, self.neighbour_window + 1, device=device)
             cand = (idx[:, None] + offsets[None, :]).clamp_(0, len(self) - 1)
-            valid = episode_t[cand] == episode_t[idx][:, None]
-            query_keys = th.cat([keys_t[idx, : self.obs_dim], scaled_actions.detach().float()], dim=1)
+            if obs is None:
+                state_part = keys_t[idx, : self.obs_dim]
+            else:
+                state_part = self.beta * (obs.detach().float().to(device) - mean_t) / std_t
+            query_keys = th.cat([state_part, scaled_actions.detach().float()], dim=1)
             cand_dist = th.linalg.vector_norm(keys_t[cand] - query_keys[:, None, :], dim=2)
-            bound, best = cand_dist.masked_fill_(~valid, float("inf")).min(dim=1)
+            bound, best = cand_dist.min(dim=1)
             nearest = cand.gather(1, best[:, None])[:, 0]
         return query_keys.cpu().numpy(), bound.cpu().numpy(), nearest.cpu().numpy()
 
@@ -281,12 +295,13 @@ class DatasetConstraint:
         self.refined_count += len(bound)
         return dist, nearest
 
-    def _torch_tensors(self, device: th.device) -> tuple[th.Tensor, th.Tensor]:
+    def _torch_tensors(self, device: th.device) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         if device not in self._torch_cache:
-            # On the CPU these share memory with the numpy arrays (no copy).
+            # On the CPU the keys share memory with the numpy array (no copy).
             self._torch_cache[device] = (
                 th.as_tensor(self.dataset_keys, device=device),
-                th.as_tensor(self._episode_id, device=device),
+                th.as_tensor(self.obs_mean, device=device),
+                th.as_tensor(self.obs_std, device=device),
             )
         return self._torch_cache[device]
 
