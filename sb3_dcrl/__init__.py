@@ -3,6 +3,7 @@
 import os
 
 from sb3_dcrl.dcrl_dfg import DCRL_DFG
+from sb3_dcrl.dcrl_dfi import DCRL_DFI
 from sb3_dcrl.envs import register_envs
 
 with open(os.path.join(os.path.dirname(__file__), "version.txt")) as _file:
@@ -10,4 +11,4 @@ with open(os.path.join(os.path.dirname(__file__), "version.txt")) as _file:
 
 register_envs()
 
-__all__ = ["DCRL_DFG", "__version__"]
+__all__ = ["DCRL_DFG", "DCRL_DFI", "__version__"]

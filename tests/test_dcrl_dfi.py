@@ -1,0 +1,120 @@
+"""DCRL_DFI: region classification, truncated rollouts, save/load with the dynamics model, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_dcrl import DCRL_DFI
+from sb3_dcrl.common.dynamics import EnsembleDynamicsModel
+from sb3_dcrl.dcrl_dfi.dcrl_dfi import IN_DISTRIBUTION, OOD, SLIGHTLY_OOD, classify_regions
+
+FAST = {
+    "policy_kwargs": {"net_arch": [32, 32]},
+    "batch_size": 64,
+    "rollout_freq": 20,
+    "rollout_batch_size": 100,
+    "rollout_horizon": 3,
+    "dynamics_kwargs": {"n_members": 3, "n_elites": 2, "hidden_sizes": (32, 32), "termination": None},
+    "dynamics_fit_kwargs": {"max_epochs": 3, "progress_bar": False},
+}
+
+
+def test_region_classification_follows_the_signs() -> None:
+    f1 = th.tensor([-0.5, 0.0, 0.2, 0.3, -0.1])
+    f2 = th.tensor([-1.0, -0.2, -0.1, 0.4, 0.2])
+    # F2 > 0 is OOD whatever F1 says (the last one is a DFF pair that disagrees with itself).
+    expected = [IN_DISTRIBUTION, IN_DISTRIBUTION, SLIGHTLY_OOD, OOD, OOD]
+    assert classify_regions(f1, f2).tolist() == expected
+
+
+@pytest.fixture(scope="module")
+def fitted_dfi(pendulum_data):
+    import gymnasium as gym
+
+    env = gym.make("Pendulum-v1", max_episode_steps=100)
+    model = DCRL_DFI("MlpPolicy", env, dataset=pendulum_data, seed=0, **FAST)
+    model.learn(60)
+    return model
+
+
+def test_learn_logs_regions_and_fills_the_model_buffer(fitted_dfi) -> None:
+    assert fitted_dfi.dynamics_model.is_fitted
+    assert fitted_dfi.model_buffer.size() > 0
+    assert fitted_dfi.epsilon1_ < fitted_dfi.epsilon2_
+    regions = fitted_dfi.regions(fitted_dfi.dataset.observations[:50])
+    assert set(np.unique(regions)) <= {0, 1, 2}
+
+
+def test_rollouts_stop_at_the_first_epsilon2_violation(fitted_dfi) -> None:
+    """Every stored model pair lies inside the epsilon2 zone (exact distance), and F2 <= 0 there."""
+    model = fitted_dfi
+    buffer = model.model_buffer
+    n = buffer.size()
+    obs, actions = buffer.observations[:n], buffer.actions[:n]
+    exact = model.constraint.query_scaled(obs.numpy(), actions.numpy())[0]
+    np.testing.assert_allclose(buffer.extras["distance"][:n, 0].numpy(), exact, rtol=1e-5, atol=1e-5)
+    assert np.all(model.constraint.cost_from_distance(exact, model.epsilon2_) <= 0)
+
+
+def test_rollout_truncation_with_a_tiny_zone(pendulum_data, pendulum_env) -> None:
+    """With epsilon2 below every policy distance, no branch gets a single step."""
+    model = DCRL_DFI("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, epsilon=1e-6, epsilon2=2e-6, **FAST)
+    model.dynamics_model.fit(pendulum_data, max_epochs=2, progress_bar=False)
+    model._rollout()
+    assert model.model_buffer.size() == 0
+    wide = DCRL_DFI("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, epsilon=50.0, epsilon2=100.0, **FAST)
+    wide.dynamics_model.fit(pendulum_data, max_epochs=2, progress_bar=False)
+    # An untrained F2 may be > 0 and stop branches too; make it feasible everywhere to isolate h.
+    with th.no_grad():
+        wide.critic.ensemble.layers[-1].bias[4:] = -1e3
+        wide.critic.ensemble.layers[-1].weight[4:] = 0.0
+    wide._rollout()
+    # Pendulum never terminates: every branch runs the whole horizon.
+    assert wide.model_buffer.size() == FAST["rollout_batch_size"] * FAST["rollout_horizon"]
+
+
+def test_save_load_keeps_the_dynamics_model(tmp_path, fitted_dfi, pendulum_env) -> None:
+    obs = fitted_dfi.dataset.observations[:10]
+    actions = fitted_dfi.dataset.actions[:10]
+    fitted_dfi.save(tmp_path / "dfi")
+    loaded = DCRL_DFI.load(tmp_path / "dfi", env=pendulum_env)
+    assert loaded.dynamics_model.is_fitted and loaded.model_buffer.size() == 0
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], fitted_dfi.predict(obs, deterministic=True)[0])
+    for level in (1, 2):
+        np.testing.assert_array_equal(
+            loaded.feasibility(obs, actions, level=level), fitted_dfi.feasibility(obs, actions, level=level)
+        )
+    next_a, r_a, _, _ = loaded.dynamics_model.step(obs, actions, deterministic=True)
+    next_b, r_b, _, _ = fitted_dfi.dynamics_model.step(obs, actions, deterministic=True)
+    np.testing.assert_array_equal(next_a, next_b)
+    np.testing.assert_array_equal(r_a, r_b)
+
+
+def test_a_fitted_dynamics_model_is_reused(tmp_path, fitted_dfi, pendulum_data, pendulum_env) -> None:
+    path = str(tmp_path / "dynamics.pt")
+    fitted_dfi.dynamics_model.save(path)
+    model = DCRL_DFI("MlpPolicy", pendulum_env, dataset=pendulum_data, dynamics_model=path, **FAST)
+    assert model.dynamics_model.is_fitted
+    reused = DCRL_DFI(
+        "MlpPolicy", pendulum_env, dataset=pendulum_data, dynamics_model=EnsembleDynamicsModel.load(path), **FAST
+    )
+    assert reused.dynamics_model.is_fitted
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"epsilon": 0.5, "epsilon2": 0.2}, "epsilon1 must be < epsilon2"),
+        ({"epsilon2_scale": 1.0}, "epsilon2_scale must be > 1"),
+        ({"rollout_horizon": 0}, "rollout_horizon"),
+        ({"rollout_horizon": 6}, "rollout_horizon"),
+        ({"real_ratio": 1.5}, "real_ratio"),
+        ({"real_ratio": -0.1}, "real_ratio"),
+        ({"nn_action_weight": 1.0}, "nn_action_weight"),
+    ],
+)
+def test_bad_arguments_are_refused(pendulum_data, pendulum_env, kwargs, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        DCRL_DFI("MlpPolicy", pendulum_env, dataset=pendulum_data, **kwargs)
