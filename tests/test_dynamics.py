@@ -181,8 +181,8 @@ def test_state_dict_in_sb3_zip(tmp_path, fitted: tuple) -> None:
     path = tmp_path / "algo.zip"
     save_to_zip_file(path, data={"n_members": model.n_members}, params={"dynamics_model": model.state_dict()})
     _, params, _ = load_from_zip_file(path, device="cpu")
-    fresh = EnsembleDynamicsModel(OBS_DIM, ACT_DIM, **SMALL)
-    assert not fresh.is_fitted
+    fresh = EnsembleDynamicsModel.from_constructor_parameters(model.get_constructor_parameters(), device="cpu")
+    assert not fresh.is_fitted and fresh.hidden_sizes == model.hidden_sizes
     fresh.load_state_dict(params["dynamics_model"])
     assert fresh.is_fitted
     a = model.step(data.observations[:50], data.actions[:50], deterministic=True)[0]
@@ -403,3 +403,17 @@ def test_rollout_buffer_errors() -> None:
         _buffer(0)
     with pytest.raises(TypeError, match="observation_space"):
         ModelRolloutBuffer(10, spaces.Discrete(3), spaces.Box(-1, 1, (ACT_DIM,)))
+
+
+def test_rollout_buffer_extra_fields() -> None:
+    buffer = ModelRolloutBuffer(
+        4, spaces.Box(-np.inf, np.inf, (OBS_DIM,)), spaces.Box(-1, 1, (ACT_DIM,)), device="cpu", extra_fields={"start": 1}
+    )
+    for start in (0, 3):  # the second batch wraps around
+        obs, actions, rewards, next_obs, dones = _batch(start, 3)
+        buffer.add(obs, actions, rewards, next_obs, dones, start=10 * rewards)
+    assert buffer.extras["start"][:, 0].tolist() == [40, 50, 20, 30]
+    samples, extras = buffer.sample_with_extras(32)
+    np.testing.assert_array_equal(extras["start"][:, 0], 10 * samples.rewards[:, 0])  # rows stay aligned
+    with pytest.raises(ValueError, match="extra fields"):
+        buffer.add(*_batch(0, 2))

@@ -562,16 +562,35 @@ class EnsembleDynamicsModel(nn.Module):
         data = th.load(path, map_location="cpu", weights_only=True)
         if not isinstance(data, dict) or "constructor" not in data or "state_dict" not in data:
             raise ValueError(f"'{path}' is not a file written by EnsembleDynamicsModel.save().")
-        kwargs = dict(data["constructor"])
-        module_name, _, qualname = kwargs.pop("activation_fn").partition(":")
-        activation: Any = importlib.import_module(module_name)
-        for part in qualname.split("."):
-            activation = getattr(activation, part)
-        if termination is not None:
-            kwargs["termination"] = termination
-        model = cls(**kwargs, activation_fn=activation, device=device)
+        model = cls.from_constructor_parameters(data["constructor"], device=device, termination=termination)
         model.load_state_dict(data["state_dict"])
         return model
+
+    @classmethod
+    def from_constructor_parameters(
+        cls,
+        parameters: dict[str, Any],
+        device: th.device | str = "auto",
+        termination: str | TerminationFn | None = None,
+    ) -> EnsembleDynamicsModel:
+        """A new, unfitted model from the output of :meth:`get_constructor_parameters`.
+
+        This is how an algorithm rebuilds the model on load before ``load_state_dict``.
+
+        :param parameters: the dictionary of :meth:`get_constructor_parameters`
+        :param device: device of the new model
+        :param termination: termination rule replacing the one in ``parameters``
+        """
+        kwargs = dict(parameters)
+        activation: Any = kwargs.pop("activation_fn", nn.SiLU)
+        if isinstance(activation, str):
+            module_name, _, qualname = activation.partition(":")
+            activation = importlib.import_module(module_name)
+            for part in qualname.split("."):
+                activation = getattr(activation, part)
+        if termination is not None:
+            kwargs["termination"] = termination
+        return cls(**kwargs, activation_fn=activation, device=device)
 
     def extra_repr(self) -> str:
         return (
