@@ -20,7 +20,6 @@ since that is where ``h != -epsilon``.
 
 from __future__ import annotations
 
-import importlib
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -158,7 +157,7 @@ class DCRL_DFI(DCRL_DFG):
     def _setup_dynamics(self) -> None:
         if self._dynamics_constructor is not None and self._dynamics_arg is None:
             # Loading: rebuild the saved model's architecture; set_parameters() then loads its weights.
-            self.dynamics_model = _build_dynamics(self._dynamics_constructor, self.device)
+            self.dynamics_model = EnsembleDynamicsModel.from_constructor_parameters(self._dynamics_constructor, self.device)
             return
         arg = self._dynamics_arg
         self._dynamics_arg = None  # never pickled: the weights are saved as a state dict
@@ -427,13 +426,3 @@ class DCRL_DFI(DCRL_DFG):
         self._record("train/region_id", id_mask.float().mean().item())
         self._record("train/region_slightly_ood", (regions == SLIGHTLY_OOD).float().mean().item())
         self._record("train/region_ood", (regions == OOD).float().mean().item())
-
-
-def _build_dynamics(constructor: dict[str, Any], device: th.device) -> EnsembleDynamicsModel:
-    """An (unfitted) dynamics model with the architecture of ``get_constructor_parameters()``."""
-    kwargs = dict(constructor)
-    module_name, _, qualname = kwargs.pop("activation_fn").partition(":")
-    activation: Any = importlib.import_module(module_name)
-    for part in qualname.split("."):
-        activation = getattr(activation, part)
-    return EnsembleDynamicsModel(**kwargs, activation_fn=activation, device=device)
