@@ -15,6 +15,7 @@ EXPERIMENTS: dict[str, str] = {
     "toycar-composition": "sb3_dcrl.benchmark.toycar:composition_main",
     "learning-check": "sb3_dcrl.benchmark.learning_check:cli",
     "throughput": "sb3_dcrl.benchmark.throughput:cli",
+    "dfi": "sb3_dcrl.benchmark.dfi:cli",
 }
 
 

@@ -239,7 +239,7 @@ class DCRL_DFI(DCRL_DFG):
         progress_bar: bool = False,
     ) -> SelfDCRL_DFI:
         if self.dataset is not None and self.dynamics_model is not None and not self.dynamics_model.is_fitted:
-            fit_kwargs = {"progress_bar": progress_bar, **self.dynamics_fit_kwargs}
+            fit_kwargs = {"progress_bar": progress_bar, "max_epochs": 100, **self.dynamics_fit_kwargs}
             stats = self.dynamics_model.fit(self.dataset, **fit_kwargs)
             self.dynamics_stats_ = {key: stats[key] for key in ("epochs", "elite_holdout_mse", "time_s") if key in stats}
             if self.verbose >= 1:

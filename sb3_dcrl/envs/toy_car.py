@@ -884,3 +884,19 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def termination(obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+    """Termination rule on observations (for model rollouts): goal reached or off the road."""
+    config = ToyCarConfig()
+    next_obs = np.asarray(next_obs).reshape(len(next_obs), -1)
+    return (next_obs[:, 3] >= 1.0) | (np.abs(next_obs[:, 0]) > config.road_half_width)
+
+
+def _register_termination() -> None:
+    from sb3_dcrl.common.termination import register_termination_fn
+
+    register_termination_fn(ENV_ID, termination, overwrite=True)
+
+
+_register_termination()
