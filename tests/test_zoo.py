@@ -20,8 +20,8 @@ import yaml
 pytest.importorskip("rl_zoo3")
 pytest.importorskip("optuna")
 
-import sb3_dcrl  # noqa: E402
-from sb3_dcrl import DCRL_DFG  # noqa: E402
+import sb3_dcrl
+from sb3_dcrl import DCRL_DFG
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV_ID = "ToyCarTracking-v0"
@@ -66,28 +66,21 @@ def run(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.Complete
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), MPLBACKEND="Agg")
     env["OMP_NUM_THREADS"] = "1"
     result = subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
-    assert result.returncode == 0, f"{' '.join(args)} exited {result.returncode}\n{result.stdout[-4000:]}\n{result.stderr[-4000:]}"
+    assert result.returncode == 0, (
+        f"{' '.join(args)} exited {result.returncode}\n{result.stdout[-4000:]}\n{result.stderr[-4000:]}"
+    )
     return result
 
 
+def zoo_args(algo: str, log_folder: Path) -> list[str]:
+    """``--algo``, ``--env`` and ``-f``: the arguments shared by train, enjoy and record_video."""
+    return ["--algo", algo, "--env", ENV_ID, "-f", str(log_folder)]
+
+
 def train_args(log_folder: Path, *extra: str) -> list[str]:
-    return [
-        "-m",
-        "zoo_plugins.train",
-        "--algo",
-        "dcrl_dfg",
-        "--env",
-        ENV_ID,
-        "--conf-file",
-        str(ROOT / "hyperparams" / "dcrl_dfg.yml"),
-        "-f",
-        str(log_folder),
-        "--num-threads",
-        "1",
-        "--seed",
-        "0",
-        *extra,
-    ]
+    """``zoo_plugins.train`` with the shipped dcrl_dfg.yml, one torch thread and a fixed seed."""
+    conf = ["--conf-file", str(ROOT / "hyperparams" / "dcrl_dfg.yml")]
+    return ["-m", "zoo_plugins.train", *zoo_args("dcrl_dfg", log_folder), *conf, "--num-threads", "1", "--seed", "0", *extra]
 
 
 @pytest.fixture(scope="module")
@@ -156,7 +149,7 @@ def test_train_writes_zoo_files(trained: tuple[Path, Path, str]) -> None:
 def test_enjoy_loads_without_dataset_and_reports_returns(trained: tuple[Path, Path, str]) -> None:
     logs, _, _ = trained
     result = run(
-        ["-c", ENJOY_WITHOUT_DATASET, "--algo", "dcrl_dfg", "--env", ENV_ID, "-f", str(logs), "-n", "300", "--no-render"],
+        ["-c", ENJOY_WITHOUT_DATASET, *zoo_args("dcrl_dfg", logs), "-n", "300", "--no-render"],
         cwd=logs,
     )
     returns = [float(value) for value in re.findall(r"Episode Reward: (-?[\d.]+)", result.stdout)]
@@ -170,7 +163,7 @@ def test_record_video(trained: tuple[Path, Path, str]) -> None:
     pytest.importorskip("moviepy")
     logs, _, _ = trained
     videos = logs / "videos"
-    run(["-m", "zoo_plugins.record_video", "--algo", "dcrl_dfg", "--env", ENV_ID, "-f", str(logs), "-n", "50", "-o", str(videos)], cwd=logs)
+    run(["-m", "zoo_plugins.record_video", *zoo_args("dcrl_dfg", logs), "-n", "50", "-o", str(videos)], cwd=logs)
     (video,) = videos.glob("*.mp4")
     assert video.stat().st_size > 1000
 
@@ -184,7 +177,10 @@ def test_plots_on_offline_logs(trained: tuple[Path, Path, str]) -> None:
     assert "curves: 1" in result.stdout
     # all_plots aggregates evaluations.npz, with gradient steps on the x-axis.
     output = logs / "all_plots"
-    run(["-m", "rl_zoo3.plots.all_plots", "-a", "dcrl_dfg", "-e", ENV_ID, "-f", str(logs), "--no-display", "-o", str(output)], cwd=logs)
+    run(
+        ["-m", "rl_zoo3.plots.all_plots", "-a", "dcrl_dfg", "-e", ENV_ID, "-f", str(logs), "--no-display", "-o", str(output)],
+        logs,
+    )
     import pickle
 
     with open(f"{output}.pkl", "rb") as file:
@@ -260,46 +256,70 @@ def test_online_only_keys_are_refused(monkeypatch: pytest.MonkeyPatch, tmp_path:
     assert not (tmp_path / "logs").exists()
 
 
+def constructor_arguments(algo_class: type) -> set[str]:
+    """Arguments of ``algo_class``, following ``**kwargs`` up the MRO (DCRL_DFI passes DCRL_DFG's on)."""
+    names: set[str] = set()
+    for klass in algo_class.__mro__:
+        if "__init__" not in vars(klass):
+            continue
+        parameters = inspect.signature(klass.__init__).parameters
+        names |= {name for name, p in parameters.items() if p.kind is not inspect.Parameter.VAR_KEYWORD}
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+            break
+    return names
+
+
 @pytest.mark.parametrize("algo", ["dcrl_dfg", "dcrl_dfi"])
 def test_hyperparams_files(algo: str) -> None:
     """Every entry names a dataset and passes only arguments of the algorithm (checked once it exists)."""
     entries = yaml.safe_load((ROOT / "hyperparams" / f"{algo}.yml").read_text())
     assert {"ToyCarTracking-v0", "Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5"} <= set(entries)
     assert entries["ToyCarTracking-v0"]["dataset"] == "toycar-p50"
-    assert entries["Hopper-v5"]["dataset"] == "hopper-medium-v5"
+    for task in ("hopper", "halfcheetah", "walker2d", "ant"):
+        assert any(entry["dataset"] == f"{task}-medium-v5" for entry in entries.values())
     algo_class = getattr(sb3_dcrl, {"dcrl_dfg": "DCRL_DFG", "dcrl_dfi": "DCRL_DFI"}[algo], None)
     for env_id, entry in entries.items():
         assert isinstance(entry["dataset"], str) and entry["policy"] == "MlpPolicy" and int(entry["n_timesteps"]) > 0
         if algo_class is not None:
-            accepted = set(inspect.signature(algo_class.__init__).parameters)
-            unknown = set(entry) - accepted - {"n_timesteps"}
+            unknown = set(entry) - constructor_arguments(algo_class) - {"n_timesteps"}
             assert not unknown, f"{algo}.yml, {env_id}: not arguments of {algo_class.__name__}: {sorted(unknown)}"
 
 
-def test_dfg_sampler_space() -> None:
+@pytest.mark.parametrize("algo", ["dcrl_dfg", "dcrl_dfi"])
+def test_sampler_space(algo: str) -> None:
     import optuna
 
-    from zoo_plugins.hyperparams_opt import convert_dcrl_dfg_params, sample_dcrl_dfg_params
+    from zoo_plugins.hyperparams_opt import CONVERTERS, SAMPLERS
 
+    algo_class = getattr(sb3_dcrl, {"dcrl_dfg": "DCRL_DFG", "dcrl_dfi": "DCRL_DFI"}[algo], None)
+    if algo_class is None:
+        pytest.skip(f"sb3_dcrl has no class for {algo} yet")
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
-    accepted = set(inspect.signature(DCRL_DFG.__init__).parameters)
+    accepted = constructor_arguments(algo_class)
     for _ in range(20):
         trial = study.ask()
-        params = sample_dcrl_dfg_params(trial, 2, 1, {})
+        params = SAMPLERS[algo](trial, 2, 1, {})
         study.tell(trial, 0.0)
         assert set(params) <= accepted and params["epsilon"] is None
         assert 0.5 <= params["beta"] <= 8.0 and 50.0 <= params["epsilon_percentile"] <= 99.0
         assert 1e-5 <= params["learning_rate"] <= 1e-3 and params["lambda_lr"] in (0.0, 1e-4, 1e-3, 1e-2)
+        if algo == "dcrl_dfi":
+            assert params["epsilon2"] is None and params["epsilon2_scale"] > 1.0 and 1 <= params["rollout_horizon"] <= 5
         # --trial-id: the converter rebuilds the same arguments from the stored params.
-        assert convert_dcrl_dfg_params(study.trials[-1].params) == params
+        assert CONVERTERS[algo](study.trials[-1].params) == params
 
 
 def test_dfi_trains_through_the_zoo(tmp_path: Path) -> None:
     if not hasattr(sb3_dcrl, "DCRL_DFI"):
         pytest.skip("sb3_dcrl.DCRL_DFI does not exist yet")
     logs = tmp_path / "logs"
-    args = ["-m", "zoo_plugins.train", "--algo", "dcrl_dfi", "--env", ENV_ID, "--conf-file", str(ROOT / "hyperparams" / "dcrl_dfi.yml")]
-    run([*args, "-f", str(logs), "-n", "200", "--eval-freq", "100", "--eval-episodes", "2", "--num-threads", "1", *FAST], cwd=tmp_path)
+    args = ["-m", "zoo_plugins.train", *zoo_args("dcrl_dfi", logs), "--conf-file", str(ROOT / "hyperparams" / "dcrl_dfi.yml")]
+    args += ["-n", "200", "--eval-freq", "100", "--eval-episodes", "2", "--num-threads", "1", "--seed", "0"]
+    # One -params list (a second one would replace the first): small networks, a small dynamics model.
+    args += [*FAST, "rollout_freq:50", "rollout_batch_size:100"]
+    args += ["dynamics_kwargs:dict(n_members=3, n_elites=2, hidden_sizes=(32, 32))", "dynamics_fit_kwargs:dict(max_epochs=2)"]
+    run(args, cwd=tmp_path)
     run_dir = logs / "dcrl_dfi" / f"{ENV_ID}_1"
-    assert (run_dir / f"{ENV_ID}.zip").is_file()
     assert np.load(run_dir / "evaluations.npz")["timesteps"].tolist() == [100, 200]
+    model = sb3_dcrl.DCRL_DFI.load(run_dir / f"{ENV_ID}.zip")
+    assert model.dynamics_model is not None and model.dynamics_model.is_fitted and model.replay_buffer is None

@@ -9,6 +9,8 @@ to rl-zoo3's own entry points, with every rl-zoo3 argument.
 
 from __future__ import annotations
 
+from typing import Any
+
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 #: rl-zoo3 name -> name of the class exported by ``sb3_dcrl`` (registered when the class exists).
@@ -23,10 +25,10 @@ def register() -> dict[str, type[BaseAlgorithm]]:
     :return: the algorithms that were registered, by their rl-zoo3 name
     """
     # Importing sb3_dcrl registers its gymnasium environments (ToyCarTracking-v0, ...).
-    import sb3_dcrl
     from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
     from rl_zoo3.utils import ALGOS
 
+    import sb3_dcrl
     from zoo_plugins.hyperparams_opt import CONVERTERS, SAMPLERS
 
     algos: dict[str, type[BaseAlgorithm]] = {}
@@ -35,8 +37,11 @@ def register() -> dict[str, type[BaseAlgorithm]]:
         if algo_class is not None:
             algos[name] = algo_class
     ALGOS.update(algos)
-    HYPERPARAMS_SAMPLER.update({name: SAMPLERS[name] for name in algos})
-    HYPERPARAMS_CONVERTER.update({name: CONVERTERS[name] for name in algos})
+    # rl-zoo3 types these tables by the type of their first function: declare them as plain tables.
+    samplers: dict[str, Any] = HYPERPARAMS_SAMPLER
+    converters: dict[str, Any] = HYPERPARAMS_CONVERTER
+    samplers.update({name: SAMPLERS[name] for name in algos})
+    converters.update({name: CONVERTERS[name] for name in algos})
     return algos
 
 
