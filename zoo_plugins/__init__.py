@@ -24,11 +24,10 @@ def register() -> dict[str, type[BaseAlgorithm]]:
 
     :return: the algorithms that were registered, by their rl-zoo3 name
     """
-    # Importing sb3_dcrl registers its gymnasium environments (ToyCarTracking-v0, ...).
     from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
     from rl_zoo3.utils import ALGOS
 
-    import sb3_dcrl
+    import sb3_dcrl  # importing it registers its gymnasium environments (ToyCarTracking-v0, ...)
     from zoo_plugins.hyperparams_opt import CONVERTERS, SAMPLERS
 
     algos: dict[str, type[BaseAlgorithm]] = {}
