@@ -1,0 +1,195 @@
+"""Command line: ``python -m sb3_dcrl.datasets {make,list,info}``.
+
+Examples::
+
+    python -m sb3_dcrl.datasets make --env Hopper-v5 --kind medium --policy sac_hopper.zip \\
+        --transitions 20000 --out /tmp/h.hdf5
+    python -m sb3_dcrl.datasets list
+    python -m sb3_dcrl.datasets info /tmp/h.hdf5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from sb3_dcrl.datasets.generate import KINDS, make_dataset
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``python -m sb3_dcrl.datasets``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_dcrl.datasets", description="Build, list and inspect offline datasets."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    make = sub.add_parser("make", help="build a D4RL-style dataset by rolling out a behavior policy")
+    make.add_argument("--env", required=True, help="Gymnasium id, e.g. Hopper-v5")
+    make.add_argument("--kind", required=True, choices=KINDS, help="dataset kind (D4RL recipe)")
+    make.add_argument("--policy", help="behavior policy: SB3 zip (medium policy for medium-replay / medium-expert)")
+    make.add_argument("--obs-norm", help="observation normalisation .npz of --policy (ARS agents)")
+    make.add_argument("--expert-policy", help="expert policy zip for --kind medium-expert")
+    make.add_argument("--expert-obs-norm", help="observation normalisation .npz of --expert-policy")
+    make.add_argument("--transitions", type=int, default=1_000_000, help="number of transitions (default 1M)")
+    make.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    make.add_argument(
+        "--out", required=True, help="output path (.hdf5 / .h5 / .npz), or a Minari dataset id with --format minari"
+    )
+    make.add_argument(
+        "--format", choices=("hdf5", "npz", "minari"), default=None, help="output format (default: from --out's suffix, hdf5)"
+    )
+    make.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    make.add_argument(
+        "--stochastic", action="store_true", help="sample the policy's action distribution (SAC) instead of its mean"
+    )
+    make.add_argument(
+        "--noise-std", type=float, default=None, help="Gaussian action noise, in units of half the action range (default 0)"
+    )
+    make.add_argument("--n-envs", type=int, default=8, help="environments rolled out side by side (default 8)")
+    make.add_argument("--target-return", type=float, default=None, help="medium level at which SAC training stops")
+    make.add_argument("--train-steps", type=int, default=1_000_000, help="cap on SAC training steps (default 1M)")
+    make.add_argument(
+        "--time-limit", type=float, default=None, help="stop each rollout after this many minutes, keeping what was collected"
+    )
+    make.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+    sub.add_parser("list", help="show the registered dataset names and whether their files exist")
+
+    info = sub.add_parser("info", help="print statistics of a dataset (path, minari:<id> or registered name)")
+    info.add_argument("spec")
+    info.add_argument("--json", action="store_true", help="print the metadata as JSON as well")
+    return parser
+
+
+def _output_format(out: str, fmt: str | None) -> str:
+    if fmt is not None:
+        return fmt
+    suffix = Path(out).suffix.lower()
+    return "npz" if suffix == ".npz" else "hdf5"
+
+
+def cmd_make(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """Build a dataset and write it; refuses an existing output without ``--overwrite``."""
+    from sb3_dcrl.datasets.loaders import save_hdf5, save_npz
+
+    fmt = _output_format(args.out, args.format)
+    # Check the destination before spending minutes on rollouts.
+    if fmt == "minari":
+        from sb3_dcrl.datasets.minari_io import minari_dataset_exists
+
+        if minari_dataset_exists(args.out) and not args.overwrite:
+            raise FileExistsError(f"Minari dataset '{args.out}' already exists; pass --overwrite to replace it.")
+    elif Path(args.out).exists() and not args.overwrite:
+        raise FileExistsError(f"'{args.out}' already exists; pass --overwrite to replace it.")
+    data = make_dataset(
+        args.env,
+        args.kind,
+        policy=args.policy,
+        obs_norm=args.obs_norm,
+        n_transitions=args.transitions,
+        seed=args.seed,
+        expert_policy=args.expert_policy,
+        expert_obs_norm=args.expert_obs_norm,
+        deterministic=False if args.stochastic else None,
+        noise_std=args.noise_std,
+        n_envs=args.n_envs,
+        target_return=args.target_return,
+        train_steps=args.train_steps,
+        progress_bar=not args.no_progress,
+        time_limit_s=None if args.time_limit is None else 60.0 * args.time_limit,
+    )
+    data.metadata["command"] = "python -m sb3_dcrl.datasets " + " ".join(shlex.quote(a) for a in argv)
+    if fmt == "minari":
+        from sb3_dcrl.datasets.minari_io import save_minari
+
+        save_minari(data, args.out, overwrite=args.overwrite)
+    elif fmt == "npz":
+        save_npz(data, args.out, overwrite=args.overwrite)
+    else:
+        save_hdf5(data, args.out, overwrite=args.overwrite)
+    print(f"Wrote {args.out}")
+    print(describe(data))
+    return 0
+
+
+def cmd_list() -> int:
+    """Print each registered name, its file and whether it exists."""
+    from sb3_dcrl.datasets.registry import data_dir, registered_datasets
+
+    entries = registered_datasets()
+    print(f"Dataset folder: {data_dir()} (set $SB3_DCRL_DATA to change it)")
+    width = max((len(name) for name in entries), default=4)
+    for name, entry in sorted(entries.items()):
+        path = entry.path()
+        if path is None:
+            state, where = "built in", "(generated in memory)"
+        else:
+            state, where = ("present" if path.is_file() else "missing"), str(path)
+        print(f"{name:<{width}}  {state:<8}  {where}")
+    return 0
+
+
+def describe(data: object) -> str:
+    """Human-readable statistics of an :class:`~sb3_dcrl.datasets.OfflineDataset`."""
+    from sb3_dcrl.datasets.generate import complete_episode_returns
+    from sb3_dcrl.datasets.offline import OfflineDataset
+    from sb3_dcrl.datasets.scores import normalized_score
+
+    assert isinstance(data, OfflineDataset)
+    meta = data.metadata
+    returns = complete_episode_returns(data)
+    lines = [
+        f"env_id:        {meta.get('env_id', '?')}",
+        f"kind:          {meta.get('kind', '?')}",
+        f"transitions:   {len(data)}",
+        f"episodes:      {len(data.episode_ends)} "
+        f"({int(data.terminals.sum())} terminals, {int(data.timeouts.sum())} timeouts)",
+        f"obs / act dim: {data.obs_dim} / {data.action_dim}",
+        f"return:        mean {np.mean(returns):.1f}, std {np.std(returns):.1f}, min {np.min(returns):.1f}, "
+        f"max {np.max(returns):.1f} over {len(returns)} complete episodes",
+    ]
+    env_id = str(meta.get("env_id", meta.get("name", "")))
+    try:
+        score = normalized_score(env_id, float(np.mean(returns)), meta)
+        lines.append(f"normalised:    {score:.1f} (D4RL reference returns)")
+    except KeyError:
+        pass
+    if "build_time_s" in meta:
+        lines.append(f"build time:    {meta['build_time_s']} s")
+    return "\n".join(lines)
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    """Print the statistics (and optionally the metadata) of a dataset."""
+    from sb3_dcrl.datasets.loaders import load_dataset
+
+    data = load_dataset(args.spec)
+    print(describe(data))
+    if args.json:
+        print(json.dumps(data.metadata, indent=2, default=str))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status (2 with a one-line message for bad input)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "make":
+            return cmd_make(args, argv)
+        if args.command == "list":
+            return cmd_list()
+        return cmd_info(args)
+    except (FileExistsError, FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,594 @@
+"""Build D4RL-style offline datasets on the Gymnasium MuJoCo tasks (DESIGN.md §5).
+
+The recipe follows D4RL (Fu et al., 2020, "D4RL: Datasets for Deep Data-Driven Reinforcement
+Learning", §5 and appendix C):
+
+- ``random``: a uniformly random policy;
+- ``medium``: a policy that reaches about a third of expert performance;
+- ``expert``: a well-trained policy;
+- ``medium-replay``: the replay buffer of a SAC run trained until its evaluation return reaches
+  the medium level;
+- ``medium-expert``: ``medium`` followed by ``expert`` (half of the transitions each).
+
+Behavior policies are Stable-Baselines3 zips given by path (``ARS`` policies may come with the
+observation normalisation they were trained with, an ``.npz`` holding ``mean``, ``var``,
+``clip_obs`` and ``epsilon``). Without a policy the tool trains a SAC agent itself (slow on CPU).
+
+Rollouts run ``n_envs`` copies of the environment side by side so that the policy network sees a
+batch of observations per call; episodes are written one after another (D4RL layout), so a
+dataset is a sequence of contiguous episodes.
+
+Sampling of the behavior policy: by default its **deterministic** action, with no added noise.
+The behavior policies' published returns are those of the deterministic policy, and measured
+here (Hopper-v5, 20k transitions) sampling SAC's own Gaussian raises the return of the "medium"
+SAC policy from about 1150 to 1600, while Gaussian noise of std 0.1 (half action range) cuts
+the "expert" ARS policy from 3290 to about 1700: either would move a dataset off its level.
+``deterministic=False`` samples a stochastic policy (SAC, TQC, PPO) as D4RL's SAC behavior
+policies did; ``noise_std`` adds clipped Gaussian noise, in units of half the action range.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import platform
+import time
+import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from tqdm.auto import tqdm
+
+from sb3_dcrl.datasets.offline import DatasetError, OfflineDataset
+
+#: Dataset kinds, as in D4RL.
+KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert")
+
+#: Policy module prefix -> (module, class) of the algorithm that saves it.
+_ALGO_BY_POLICY_MODULE = {
+    "stable_baselines3.sac": ("stable_baselines3", "SAC"),
+    "stable_baselines3.td3": ("stable_baselines3", "TD3"),
+    "stable_baselines3.ddpg": ("stable_baselines3", "DDPG"),
+    "stable_baselines3.ppo": ("stable_baselines3", "PPO"),
+    "stable_baselines3.a2c": ("stable_baselines3", "A2C"),
+    "sb3_contrib.ars": ("sb3_contrib", "ARS"),
+    "sb3_contrib.tqc": ("sb3_contrib", "TQC"),
+    "sb3_contrib.crossq": ("sb3_contrib", "CrossQ"),
+    "sb3_contrib.trpo": ("sb3_contrib", "TRPO"),
+}
+
+ActFn = Callable[[np.ndarray], np.ndarray]
+
+
+# ---------------------------------------------------------------------------------------------- policies
+@dataclass
+class BehaviorPolicy:
+    """A behavior policy: a function from a batch of raw observations to a batch of env actions.
+
+    :param act: maps ``(n, obs_dim)`` raw observations to ``(n, action_dim)`` actions in env units
+    :param description: metadata describing the policy (path, algorithm, sampling)
+    """
+
+    act: ActFn
+    description: dict[str, Any]
+
+
+def detect_algorithm(path: str | os.PathLike) -> str:
+    """Name of the SB3 / sb3-contrib algorithm that saved the zip at ``path`` (e.g. ``"SAC"``).
+
+    SB3 stores the policy class in the zip's ``data`` JSON; its module names the algorithm.
+    """
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (OSError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+        raise DatasetError(f"'{path}' is not a Stable-Baselines3 model zip: {exc}") from exc
+    module = str(data.get("policy_class", {}).get("__module__", ""))
+    for prefix, (_, name) in _ALGO_BY_POLICY_MODULE.items():
+        if module.startswith(prefix):
+            return name
+    raise DatasetError(
+        f"Cannot tell which algorithm saved '{path}' (policy module '{module}'); "
+        f"supported: {sorted(name for _, name in _ALGO_BY_POLICY_MODULE.values())}."
+    )
+
+
+def load_sb3_model(path: str | os.PathLike, algo: str | None = None) -> Any:
+    """Load an SB3 / sb3-contrib model zip on the CPU, detecting its algorithm when ``algo`` is None."""
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise FileNotFoundError(f"Behavior policy not found: '{path}'.")
+    algo = algo or detect_algorithm(path)
+    for module_name, name in _ALGO_BY_POLICY_MODULE.values():
+        if name.upper() == algo.upper():
+            cls = getattr(importlib.import_module(module_name), name)
+            return cls.load(path, device="cpu")
+    raise DatasetError(f"Unknown algorithm '{algo}' for '{path}'.")
+
+
+def load_obs_norm(path: str | os.PathLike) -> Callable[[np.ndarray], np.ndarray]:
+    """Observation normalisation from an ``.npz`` with ``mean``, ``var``, ``clip_obs``, ``epsilon``
+    (the fields of SB3's ``VecNormalize``): ``clip((obs - mean) / sqrt(var + epsilon), ±clip_obs)``."""
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise FileNotFoundError(f"Observation normalisation file not found: '{path}'.")
+    with np.load(path) as data:
+        missing = [key for key in ("mean", "var") if key not in data.files]
+        if missing:
+            raise DatasetError(f"Observation normalisation file '{path}' lacks the key(s) {missing}.")
+        mean = np.asarray(data["mean"], dtype=np.float64)
+        std = np.sqrt(np.asarray(data["var"], dtype=np.float64) + float(data["epsilon"] if "epsilon" in data.files else 1e-8))
+        clip = float(data["clip_obs"]) if "clip_obs" in data.files else np.inf
+
+    def normalize(obs: np.ndarray) -> np.ndarray:
+        if obs.shape[-1] != mean.shape[-1]:
+            raise DatasetError(
+                f"Observation normalisation '{path}' has dimension {mean.shape[-1]}, observations have {obs.shape[-1]}."
+            )
+        return np.clip((obs - mean) / std, -clip, clip).astype(np.float32)
+
+    return normalize
+
+
+def check_policy_spaces(model: Any, env: gym.Env, name: str = "policy") -> None:
+    """Raise :class:`DatasetError` if ``model``'s observation or action space does not match ``env``'s."""
+    env_obs, env_act = env.observation_space, env.action_space
+    pol_obs, pol_act = model.observation_space, model.action_space
+    env_id = env.spec.id if env.spec is not None else type(env).__name__
+    if not isinstance(env_act, spaces.Box) or not isinstance(pol_act, spaces.Box):
+        raise DatasetError(f"Only Box action spaces are supported: {name} has {pol_act}, {env_id} has {env_act}.")
+    if pol_obs.shape != env_obs.shape:
+        raise DatasetError(
+            f"Space mismatch: {name} expects observations of shape {pol_obs.shape}, {env_id} gives {env_obs.shape}."
+        )
+    if pol_act.shape != env_act.shape:
+        raise DatasetError(
+            f"Space mismatch: {name} outputs actions of shape {pol_act.shape}, {env_id} expects {env_act.shape}."
+        )
+    if not (np.allclose(pol_act.low, env_act.low) and np.allclose(pol_act.high, env_act.high)):
+        raise DatasetError(
+            f"Space mismatch: {name}'s action bounds [{pol_act.low.min()}, {pol_act.high.max()}] differ from "
+            f"{env_id}'s [{env_act.low.min()}, {env_act.high.max()}]."
+        )
+
+
+def make_behavior_policy(
+    model: Any,
+    env: gym.Env,
+    obs_norm: str | os.PathLike | None = None,
+    deterministic: bool | None = None,
+    noise_std: float | None = None,
+    seed: int = 0,
+    path: str | os.PathLike | None = None,
+) -> BehaviorPolicy:
+    """Wrap an SB3 model (or a path to its zip) as a batched :class:`BehaviorPolicy` for ``env``.
+
+    :param model: an SB3 model or the path to its zip
+    :param env: the environment (for the space check and the action bounds)
+    :param obs_norm: optional ``.npz`` observation normalisation the policy was trained with
+    :param deterministic: use the policy's deterministic action (default ``True``); ``False``
+        samples from a stochastic policy's action distribution (SAC, TQC, PPO, ...)
+    :param noise_std: Gaussian noise added to the action, in units of half the action range;
+        default ``0`` (see the module docstring)
+    :param seed: seed of the policy's sampling and of the noise
+    :param path: where the model came from (for the metadata)
+    """
+    if isinstance(model, (str, os.PathLike)):
+        path = model
+        model = load_sb3_model(model)
+    algo = type(model).__name__
+    check_policy_spaces(model, env, name=f"behavior policy '{path or algo}'")
+    if deterministic is None:
+        deterministic = True
+    if noise_std is None:
+        noise_std = 0.0
+    if noise_std < 0:
+        raise ValueError(f"noise_std must be >= 0, got {noise_std}.")
+    normalize = load_obs_norm(obs_norm) if obs_norm is not None else None
+    assert isinstance(env.action_space, spaces.Box)
+    low, high = env.action_space.low, env.action_space.high
+    half_range = (high - low) / 2.0
+    rng = np.random.default_rng(seed)
+    model.set_random_seed(seed)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        policy_obs = normalize(obs) if normalize is not None else obs
+        actions, _ = model.predict(policy_obs, deterministic=deterministic)
+        actions = np.asarray(actions, dtype=np.float64).reshape(len(obs), -1)
+        if noise_std > 0:
+            actions = actions + noise_std * half_range * rng.standard_normal(actions.shape)
+        return np.clip(actions, low, high).astype(np.float32)
+
+    description = {
+        "path": None if path is None else str(Path(path).resolve()),
+        "algo": algo,
+        "obs_norm": None if obs_norm is None else str(Path(obs_norm).resolve()),
+        "deterministic": bool(deterministic),
+        "noise_std": float(noise_std),
+    }
+    return BehaviorPolicy(act, description)
+
+
+def random_policy(env: gym.Env, seed: int = 0) -> BehaviorPolicy:
+    """The uniformly random policy of D4RL's ``random`` datasets."""
+    space = env.action_space
+    if not isinstance(space, spaces.Box):
+        raise DatasetError(f"Only Box action spaces are supported, got {space}.")
+    rng = np.random.default_rng(seed)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        return rng.uniform(space.low, space.high, size=(len(obs), *space.shape)).astype(np.float32)
+
+    return BehaviorPolicy(act, {"path": None, "algo": "uniform-random", "deterministic": False, "noise_std": 0.0})
+
+
+# ---------------------------------------------------------------------------------------------- rollouts
+def collect_transitions(
+    env_id: str,
+    policy: BehaviorPolicy | Callable[[gym.Env], BehaviorPolicy],
+    n_transitions: int,
+    seed: int = 0,
+    n_envs: int = 8,
+    env_kwargs: dict[str, Any] | None = None,
+    progress_bar: bool = True,
+    desc: str | None = None,
+    time_limit_s: float | None = None,
+) -> OfflineDataset:
+    """Roll out ``policy`` in ``n_envs`` copies of ``env_id`` and return exactly ``n_transitions``.
+
+    Episodes are stored contiguously, in the order they finish. The collection stops once the
+    finished episodes hold ``n_transitions``; the last episode is cut to fit and its last step
+    marked a time-out (as D4RL's final episode, which also stops at the transition budget).
+    Episodes still running at that point are discarded.
+
+    :param env_id: Gymnasium id
+    :param policy: the behavior policy, or a function of the env that builds it
+    :param n_transitions: number of transitions to return
+    :param seed: env ``i`` is reset with ``seed + i`` on its first episode
+    :param n_envs: environments stepped side by side (one batched policy call per step)
+    :param env_kwargs: passed to ``gym.make``
+    :param progress_bar: show a tqdm bar
+    :param desc: progress bar label
+    :param time_limit_s: stop collecting after this many seconds and return the finished
+        episodes (fewer than ``n_transitions``; ``metadata["time_limit_hit"]`` says so)
+    """
+    if n_transitions < 1:
+        raise ValueError(f"n_transitions must be >= 1, got {n_transitions}.")
+    env_kwargs = dict(env_kwargs or {})
+    vec_env = gym.vector.SyncVectorEnv(
+        [lambda: gym.make(env_id, **env_kwargs) for _ in range(n_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    if not isinstance(policy, BehaviorPolicy):
+        policy = policy(vec_env.envs[0])
+    obs, _ = vec_env.reset(seed=[seed + i for i in range(n_envs)])
+    # One list of per-step tuples per running episode, then finished episodes in order.
+    running: list[list[tuple[np.ndarray, ...]]] = [[] for _ in range(n_envs)]
+    finished: list[dict[str, np.ndarray]] = []
+    stored = 0
+    last_cut = False
+    time_limit_hit = False
+    deadline = None if time_limit_s is None else time.perf_counter() + time_limit_s
+    bar = tqdm(total=n_transitions, desc=desc or env_id, unit="step", disable=not progress_bar, smoothing=0.05)
+    try:
+        while stored < n_transitions:
+            actions = policy.act(np.asarray(obs))
+            next_obs, rewards, terminations, truncations, infos = vec_env.step(actions)
+            real_next = np.array(next_obs, copy=True)
+            if "_final_obs" in infos:
+                for j in np.flatnonzero(infos["_final_obs"]):
+                    real_next[j] = infos["final_obs"][j]
+            for i in range(n_envs):
+                running[i].append((obs[i], actions[i], rewards[i], real_next[i], terminations[i], truncations[i]))
+                if terminations[i] or truncations[i]:
+                    episode = _stack_episode(running[i])
+                    running[i] = []
+                    take = min(len(episode["rewards"]), n_transitions - stored)
+                    if take < len(episode["rewards"]):
+                        episode = {key: value[:take] for key, value in episode.items()}
+                        episode["timeouts"][-1] = not episode["terminals"][-1]
+                        last_cut = True
+                    finished.append(episode)
+                    stored += take
+                    bar.update(take)
+                    if stored >= n_transitions:
+                        break
+            obs = next_obs
+            if deadline is not None and stored < n_transitions and time.perf_counter() > deadline and finished:
+                time_limit_hit = True
+                break
+    finally:
+        bar.close()
+        vec_env.close()
+    arrays = {key: np.concatenate([episode[key] for episode in finished]) for key in finished[0]}
+    metadata = {"env_id": env_id, "behavior_policy": policy.description, "last_episode_cut": last_cut}
+    if time_limit_hit:
+        metadata["time_limit_hit"] = True
+    return OfflineDataset(**arrays, metadata=metadata)
+
+
+def _stack_episode(steps: list[tuple[np.ndarray, ...]]) -> dict[str, np.ndarray]:
+    obs, actions, rewards, next_obs, terminals, timeouts = zip(*steps, strict=True)
+    return {
+        "observations": np.asarray(obs, dtype=np.float32),
+        "actions": np.asarray(actions, dtype=np.float32),
+        "rewards": np.asarray(rewards, dtype=np.float32),
+        "next_observations": np.asarray(next_obs, dtype=np.float32),
+        "terminals": np.asarray(terminals, dtype=bool),
+        # A step that both terminates and truncates is a termination (no bootstrapping).
+        "timeouts": np.asarray(timeouts, dtype=bool) & ~np.asarray(terminals, dtype=bool),
+    }
+
+
+def complete_episode_returns(dataset: OfflineDataset) -> np.ndarray:
+    """Returns of the *complete* episodes of ``dataset``: all but a last episode that the
+    transition budget cut (``metadata["last_episode_cut"]``), unless it is the only one."""
+    returns = dataset.episode_returns()
+    if dataset.metadata.get("last_episode_cut", False) and len(returns) > 1:
+        returns = returns[:-1]
+    return returns
+
+
+def return_statistics(dataset: OfflineDataset, returns: np.ndarray | None = None) -> dict[str, float | int]:
+    """Count, mean, std, min and max of episode returns (default: :func:`complete_episode_returns`)."""
+    r = complete_episode_returns(dataset) if returns is None else np.asarray(returns, dtype=np.float64)
+    return {
+        "episodes": len(r),
+        "return_mean": float(np.mean(r)),
+        "return_std": float(np.std(r)),
+        "return_min": float(np.min(r)),
+        "return_max": float(np.max(r)),
+    }
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages that shape a generated dataset."""
+    versions = {"python": platform.python_version()}
+    for name in ("sb3_dcrl", "stable_baselines3", "sb3_contrib", "gymnasium", "mujoco", "torch", "numpy"):
+        try:
+            versions[name] = str(importlib.import_module(name).__version__)
+        except (ImportError, AttributeError):
+            continue
+    return versions
+
+
+# ---------------------------------------------------------------------------------------------- SAC runs
+def train_sac(
+    env_id: str,
+    max_steps: int,
+    target_return: float | None = None,
+    seed: int = 0,
+    eval_freq: int = 5_000,
+    n_eval_episodes: int = 5,
+    learning_starts: int = 10_000,
+    progress_bar: bool = True,
+    verbose: int = 0,
+    sac_kwargs: dict[str, Any] | None = None,
+) -> tuple[Any, OfflineDataset, dict[str, Any]]:
+    """Train an SB3 SAC agent on ``env_id``; stop when its evaluation return reaches ``target_return``.
+
+    This is D4RL's ``medium-replay`` recipe: the replay buffer of a SAC run stopped at the
+    medium level. Evaluation uses SB3's ``EvalCallback`` (deterministic actions) with
+    ``StopTrainingOnRewardThreshold``; ``max_steps`` caps the run when the target is not reached
+    (or when ``target_return`` is None, as for an expert run).
+
+    :return: the model, its replay buffer as an :class:`OfflineDataset` (env action units) and
+        a summary (steps run, whether the target was reached, last evaluation returns)
+    """
+    import torch as th
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import EvalCallback, StopTrainingOnRewardThreshold
+    from stable_baselines3.common.monitor import Monitor
+
+    env = Monitor(gym.make(env_id))
+    eval_env = Monitor(gym.make(env_id))
+    eval_env.reset(seed=seed + 10_000)
+    kwargs: dict[str, Any] = {"learning_starts": min(learning_starts, max_steps), "buffer_size": max_steps, "seed": seed}
+    kwargs.update(sac_kwargs or {})
+    model = SAC("MlpPolicy", env, device="cpu", verbose=verbose, **kwargs)
+    stop = StopTrainingOnRewardThreshold(target_return, verbose=verbose) if target_return is not None else None
+    eval_callback = EvalCallback(
+        eval_env,
+        callback_on_new_best=stop,
+        n_eval_episodes=n_eval_episodes,
+        eval_freq=eval_freq,
+        deterministic=True,
+        verbose=verbose,
+    )
+    threads = th.get_num_threads()
+    try:
+        model.learn(total_timesteps=max_steps, callback=eval_callback, progress_bar=progress_bar)
+    finally:
+        env.close()
+        eval_env.close()
+        th.set_num_threads(threads)
+    buffer = model.replay_buffer
+    assert buffer is not None
+    n = buffer.buffer_size if buffer.full else buffer.pos
+    dones = buffer.dones[:n, 0].astype(bool)
+    timeouts = buffer.timeouts[:n, 0].astype(bool) & dones
+    cut = not dones[-1]
+    timeouts[-1] = timeouts[-1] or cut  # the run stopped inside an episode: cut it there
+    replay = OfflineDataset(
+        observations=buffer.observations[:n, 0],
+        actions=model.policy.unscale_action(buffer.actions[:n, 0]),
+        rewards=buffer.rewards[:n, 0],
+        next_observations=buffer.next_observations[:n, 0],
+        terminals=dones & ~timeouts,
+        timeouts=timeouts,
+        metadata={"env_id": env_id, "last_episode_cut": bool(cut)},
+    )
+    reached = target_return is not None and eval_callback.best_mean_reward >= target_return
+    summary = {
+        "algo": "SAC",
+        "steps": int(model.num_timesteps),
+        "max_steps": int(max_steps),
+        "target_return": target_return,
+        "target_reached": bool(reached),
+        "best_eval_return": float(eval_callback.best_mean_reward),
+        "last_eval_return": float(eval_callback.last_mean_reward),
+        "seed": seed,
+    }
+    return model, replay, summary
+
+
+# ---------------------------------------------------------------------------------------------- datasets
+def _policy_for(
+    env_id: str,
+    policy: str | os.PathLike | Any | None,
+    obs_norm: str | os.PathLike | None,
+    deterministic: bool | None,
+    noise_std: float | None,
+    seed: int,
+) -> Callable[[gym.Env], BehaviorPolicy]:
+    def build(env: gym.Env) -> BehaviorPolicy:
+        return make_behavior_policy(policy, env, obs_norm, deterministic, noise_std, seed=seed)
+
+    return build
+
+
+def medium_target_return(env_id: str) -> float:
+    """D4RL's notion of "medium": a third of the way from the random to the expert reference return."""
+    from sb3_dcrl.datasets.scores import reference_scores
+
+    low, high = reference_scores(env_id)
+    return low + (high - low) / 3.0
+
+
+def make_dataset(
+    env_id: str,
+    kind: str,
+    policy: str | os.PathLike | Any | None = None,
+    obs_norm: str | os.PathLike | None = None,
+    n_transitions: int = 1_000_000,
+    seed: int = 0,
+    expert_policy: str | os.PathLike | Any | None = None,
+    expert_obs_norm: str | os.PathLike | None = None,
+    deterministic: bool | None = None,
+    noise_std: float | None = None,
+    n_envs: int = 8,
+    target_return: float | None = None,
+    train_steps: int = 1_000_000,
+    progress_bar: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
+    time_limit_s: float | None = None,
+) -> OfflineDataset:
+    """Build a D4RL-style dataset of kind ``kind`` for ``env_id``.
+
+    :param env_id: Gymnasium id, e.g. ``"Hopper-v5"``
+    :param kind: one of :data:`KINDS`
+    :param policy: behavior policy (SB3 zip path or model): the medium policy for ``medium``,
+        ``medium-replay`` (its return sets the stop level) and ``medium-expert``, the expert one
+        for ``expert``; ignored for ``random``. Without it the tool trains SAC itself.
+    :param obs_norm: observation normalisation ``.npz`` of ``policy`` (ARS agents)
+    :param n_transitions: transitions of ``random``, ``medium``, ``expert`` and of
+        ``medium-expert`` (half from each policy); ``medium-replay`` holds the whole replay buffer
+    :param seed: seed of the environments, the policy sampling and SAC training
+    :param expert_policy: the expert policy of ``medium-expert``
+    :param expert_obs_norm: its observation normalisation
+    :param deterministic: see :func:`make_behavior_policy`
+    :param noise_std: see :func:`make_behavior_policy`
+    :param n_envs: environments rolled out side by side (batched policy inference)
+    :param target_return: the "medium" level at which SAC training stops (``medium-replay``, or
+        ``medium`` without a policy); default: the return of ``policy`` measured on 10 episodes,
+        else :func:`medium_target_return`
+    :param train_steps: cap on environment steps of a SAC run the tool trains itself
+    :param progress_bar: show progress bars
+    :param env_kwargs: passed to ``gym.make``
+    :param time_limit_s: per rollout, stop after this many seconds with what was collected
+    :return: the dataset, with metadata (kind, env id, behavior policy, return statistics,
+        reference scores, versions, build time)
+    """
+    if kind not in KINDS:
+        raise ValueError(f"Unknown dataset kind '{kind}'; choose one of {', '.join(KINDS)}.")
+    start = time.perf_counter()
+    episode_returns = None
+    common: dict[str, Any] = {"n_envs": n_envs, "env_kwargs": env_kwargs, "progress_bar": progress_bar, "time_limit_s": time_limit_s}
+    training: dict[str, Any] | None = None
+    if kind == "random":
+        data = collect_transitions(env_id, lambda env: random_policy(env, seed), n_transitions, seed, **common)
+    elif kind in ("medium", "expert"):
+        if policy is None:
+            level = None
+            if kind == "medium":
+                level = target_return if target_return is not None else medium_target_return(env_id)
+            policy, _, training = train_sac(env_id, train_steps, level, seed=seed, progress_bar=progress_bar)
+        build = _policy_for(env_id, policy, obs_norm, deterministic, noise_std, seed)
+        data = collect_transitions(env_id, build, n_transitions, seed, desc=f"{env_id} {kind}", **common)
+    elif kind == "medium-replay":
+        policy_stats = None
+        if target_return is None and policy is not None:
+            probe = collect_transitions(
+                env_id,
+                _policy_for(env_id, policy, obs_norm, deterministic, noise_std, seed + 20_000),
+                10_000,
+                seed + 20_000,
+                desc=f"{env_id} medium level",
+                **common,
+            )
+            policy_stats = return_statistics(probe)
+            target_return = policy_stats["return_mean"]
+        if target_return is None:
+            target_return = medium_target_return(env_id)
+        _, data, training = train_sac(env_id, train_steps, target_return, seed=seed, progress_bar=progress_bar)
+        data.metadata["behavior_policy"] = {"algo": "SAC", "replay_buffer": True, "medium_policy": _path_or_none(policy)}
+        if policy_stats is not None:
+            training["medium_policy_return"] = policy_stats
+    else:  # medium-expert
+        # A missing policy is trained by the recursive calls (SAC to the medium level / for train_steps).
+        half = n_transitions // 2
+        shared: dict[str, Any] = {
+            "deterministic": deterministic,
+            "noise_std": noise_std,
+            "n_envs": n_envs,
+            "target_return": target_return,
+            "train_steps": train_steps,
+            "progress_bar": progress_bar,
+            "env_kwargs": env_kwargs,
+            "time_limit_s": time_limit_s,
+        }
+        medium = make_dataset(env_id, "medium", policy, obs_norm, half, seed, **shared)
+        expert = make_dataset(env_id, "expert", expert_policy, expert_obs_norm, n_transitions - half, seed + 1, **shared)
+        data = OfflineDataset.concatenate([medium, expert], metadata={"env_id": env_id})
+        data.metadata["behavior_policy"] = {
+            "medium": medium.metadata["behavior_policy"],
+            "expert": expert.metadata["behavior_policy"],
+        }
+        data.metadata["parts"] = {
+            "medium": medium.metadata["return_statistics"],
+            "expert": expert.metadata["return_statistics"],
+        }
+        data.metadata["last_episode_cut"] = expert.metadata.get("last_episode_cut", False)
+        episode_returns = np.concatenate([complete_episode_returns(medium), complete_episode_returns(expert)])
+    data.metadata.update(
+        {
+            "env_id": env_id,
+            "kind": kind,
+            "seed": seed,
+            "n_envs": n_envs,
+            "source": "sb3_dcrl.datasets.generate",
+            "return_statistics": return_statistics(data, episode_returns),
+            "versions": package_versions(),
+            "build_time_s": round(time.perf_counter() - start, 1),
+        }
+    )
+    if training is not None:
+        data.metadata["training"] = training
+    try:
+        from sb3_dcrl.datasets.scores import reference_scores
+
+        data.metadata["ref_min_score"], data.metadata["ref_max_score"] = reference_scores(env_id)
+    except KeyError:
+        pass
+    return data
+
+
+def _path_or_none(policy: Any) -> str | None:
+    return str(Path(policy).resolve()) if isinstance(policy, (str, os.PathLike)) else None
