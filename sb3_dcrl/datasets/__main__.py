@@ -57,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument(
         "--time-limit", type=float, default=None, help="stop each rollout after this many minutes, keeping what was collected"
     )
+    make.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1: small networks, batched on CPU)")
     make.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
     sub.add_parser("list", help="show the registered dataset names and whether their files exist")
@@ -76,8 +77,12 @@ def _output_format(out: str, fmt: str | None) -> str:
 
 def cmd_make(args: argparse.Namespace, argv: Sequence[str]) -> int:
     """Build a dataset and write it; refuses an existing output without ``--overwrite``."""
+    import torch as th
+
     from sb3_dcrl.datasets.loaders import save_hdf5, save_npz
 
+    # Measured on the 2-core project machine: a 64-step SAC update took 18 s with 2 threads, 1 s with 1.
+    th.set_num_threads(args.torch_threads)
     fmt = _output_format(args.out, args.format)
     # Check the destination before spending minutes on rollouts.
     if fmt == "minari":

@@ -510,7 +510,12 @@ def make_dataset(
         raise ValueError(f"Unknown dataset kind '{kind}'; choose one of {', '.join(KINDS)}.")
     start = time.perf_counter()
     episode_returns = None
-    common: dict[str, Any] = {"n_envs": n_envs, "env_kwargs": env_kwargs, "progress_bar": progress_bar, "time_limit_s": time_limit_s}
+    common: dict[str, Any] = {
+        "n_envs": n_envs,
+        "env_kwargs": env_kwargs,
+        "progress_bar": progress_bar,
+        "time_limit_s": time_limit_s,
+    }
     training: dict[str, Any] | None = None
     if kind == "random":
         data = collect_transitions(env_id, lambda env: random_policy(env, seed), n_transitions, seed, **common)

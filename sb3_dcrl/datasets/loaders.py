@@ -53,8 +53,9 @@ def load_hdf5(path: str | os.PathLike, derive_next_observations: bool | None = N
     Required keys: ``observations``, ``actions``, ``rewards``, ``terminals``; optional:
     ``timeouts`` (all ``False`` when absent), ``next_observations`` and ``metadata/*`` attributes.
     Without ``next_observations`` they are derived as D4RL's ``qlearning_dataset`` does:
-    ``s'_i = s_{i+1}``, and the last transition of each episode that ends in a time-out is dropped
-    (its next state is not in the file).
+    ``s'_i = s_{i+1}``; the step of each time-out and the file's last step are dropped (their next
+    state is not in the file). Without ``timeouts`` in the file nothing but the last step is
+    dropped (D4RL would guess time-outs from the env's step limit).
 
     :param path: file path
     :param derive_next_observations: force (``True``) or forbid (``False``) the derivation;
@@ -85,24 +86,34 @@ def load_hdf5(path: str | os.PathLike, derive_next_observations: bool | None = N
 
 
 def _derive_next_observations(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """D4RL ``qlearning_dataset``: ``s'_i = s_{i+1}``; drop the time-out step and the file's last step."""
+    """D4RL's ``qlearning_dataset`` (``terminate_on_end=False``, file with ``timeouts``).
+
+    D4RL loops over ``i < N - 1`` with ``s'_i = s_{i+1}`` and skips every step whose
+    ``timeouts[i]`` is set (its next state is not in the file), so the file's last step is
+    always dropped, terminal or not. A terminal step keeps ``s_{i+1}`` (the next episode's
+    first state) as its ``s'``; it is never bootstrapped from. Unlike D4RL, which returns no
+    time-outs, the transition kept just before a dropped step (and the last kept one) is
+    marked a time-out, so episode boundaries survive.
+    """
     obs = arrays["observations"]
     n = len(obs)
     terminals = np.asarray(arrays["terminals"]).astype(bool).reshape(n)
     timeouts = np.asarray(arrays["timeouts"]).astype(bool).reshape(n)
     keep = ~timeouts
-    keep[-1] = bool(terminals[-1])  # the last step's next state is unknown unless it terminates
-    next_obs = np.empty_like(obs)
-    next_obs[:-1] = obs[1:]
-    next_obs[-1] = obs[-1]  # only kept for a terminal, where s' is never bootstrapped from
-    out = {key: np.asarray(value)[keep] for key, value in arrays.items() if key != "next_observations"}
-    out["next_observations"] = next_obs[keep]
-    # The transition before a dropped time-out step now ends its episode: mark it a time-out.
+    keep[-1] = False  # D4RL stops at N - 1: the last step has no next observation in the file
     kept_idx = np.flatnonzero(keep)
-    dropped_next = np.zeros(len(kept_idx), dtype=bool)
-    dropped_next[:-1] = np.diff(kept_idx) > 1
-    dropped_next[-1] = kept_idx[-1] != n - 1 or not terminals[-1]
-    out["timeouts"] = (out["timeouts"].astype(bool) | dropped_next) & ~out["terminals"].astype(bool)
+    if len(kept_idx) == 0:
+        raise DatasetError(
+            f"No transition is left after deriving 'next_observations' from {n} step(s): "
+            "every step is a time-out or the file's last step."
+        )
+    out = {key: np.asarray(value)[kept_idx] for key, value in arrays.items() if key != "next_observations"}
+    out["next_observations"] = np.asarray(obs)[kept_idx + 1]
+    out["terminals"] = terminals[kept_idx]
+    # The kept transition before a dropped step ends its episode here: mark it a time-out.
+    ends_here = np.ones(len(kept_idx), dtype=bool)
+    ends_here[:-1] = np.diff(kept_idx) > 1
+    out["timeouts"] = ends_here & ~out["terminals"]
     return out
 
 
@@ -179,7 +190,8 @@ def save_npz(dataset: OfflineDataset, path: str | os.PathLike, overwrite: bool =
     _check_writable(path, overwrite)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
     try:
-        np.savez(tmp, **dataset.to_dict(), metadata=np.array(json.dumps(_jsonable(dataset.metadata))))
+        arrays: dict[str, Any] = dict(dataset.to_dict(), metadata=np.array(json.dumps(_jsonable(dataset.metadata))))
+        np.savez(tmp, **arrays)
         os.replace(tmp, path)
     finally:
         if tmp.exists():

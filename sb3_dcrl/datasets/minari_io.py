@@ -144,7 +144,8 @@ def save_minari(
 
     :param dataset: the data
     :param dataset_id: Minari id, ``(namespace/)name-v<version>``
-    :param env_id: Gymnasium id recorded as the dataset's environment (default: ``metadata["env_id"]``)
+    :param env_id: Gymnasium id recorded as the dataset's environment (default: ``metadata["env_id"]``);
+        an id gymnasium does not know is stored in the metadata only
     :param overwrite: replace an existing dataset of that id
     :param author: recorded author
     :param description: recorded description (default: built from the metadata)
@@ -182,10 +183,11 @@ def save_minari(
 
     obs_space: spaces.Space = spaces.Box(-np.inf, np.inf, shape=(dataset.obs_dim,), dtype=np.float32)
     act_space: spaces.Space = spaces.Box(-np.inf, np.inf, shape=(dataset.action_dim,), dtype=np.float32)
-    env: Any = None
-    if env_id is not None:
-        import gymnasium as gym
+    import gymnasium as gym
 
+    env: Any = None
+    # An env id gymnasium does not know (e.g. from another machine) is kept in the metadata only.
+    if env_id is not None and env_id in gym.registry:
         env = gym.spec(env_id)
         probe = gym.make(env_id)
         obs_space, act_space = probe.observation_space, probe.action_space

@@ -56,8 +56,7 @@ class OfflineDataset:
         for name in FIELDS:
             if len(getattr(self, name)) != n:
                 raise DatasetError(
-                    f"Length mismatch: field '{name}' has {len(getattr(self, name))} entries "
-                    f"but 'observations' has {n}."
+                    f"Length mismatch: field '{name}' has {len(getattr(self, name))} entries but 'observations' has {n}."
                 )
         if n == 0:
             raise DatasetError("The dataset is empty: 'observations' has 0 entries.")

@@ -66,8 +66,7 @@ def resolve_registered(name: str) -> OfflineDataset:
         close = sorted(n for n in _REGISTRY if name.split("-")[0] in n)[:8]
         hint = f" Similar names: {', '.join(close)}." if close else ""
         raise FileNotFoundError(
-            f"Unknown dataset '{name}': not a file path (.hdf5, .h5, .npz), not 'minari:<id>' "
-            f"and not a registered name.{hint}"
+            f"Unknown dataset '{name}': not a file path (.hdf5, .h5, .npz), not 'minari:<id>' and not a registered name.{hint}"
         )
     entry = _REGISTRY[name]
     if entry.factory is not None:

@@ -1,0 +1,521 @@
+"""Tests of the dataset tools: loaders, generation, Minari I/O, scores, registry and CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pytest
+
+from sb3_dcrl.datasets import (
+    DatasetError,
+    OfflineDataset,
+    load_dataset,
+    load_hdf5,
+    save_hdf5,
+    save_npz,
+)
+from sb3_dcrl.datasets.__main__ import main as cli_main
+from sb3_dcrl.datasets.generate import (
+    collect_transitions,
+    load_obs_norm,
+    make_behavior_policy,
+    make_dataset,
+    random_policy,
+    train_sac,
+)
+from sb3_dcrl.datasets.scores import D4RL_REF_SCORES, normalized_score, reference_scores, task_family
+
+
+# ---------------------------------------------------------------------------------------------- fixtures
+def _toy_dataset(n_episodes: int = 4, seed: int = 0) -> OfflineDataset:
+    """Contiguous episodes of a random walk: some terminate, some time out."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for k in range(n_episodes):
+        length = int(rng.integers(3, 8))
+        states = rng.normal(size=(length + 1, 3)).astype(np.float32)
+        terminals = np.zeros(length, dtype=bool)
+        timeouts = np.zeros(length, dtype=bool)
+        (terminals if k % 2 == 0 else timeouts)[-1] = True
+        parts.append(
+            dict(
+                observations=states[:-1],
+                actions=rng.uniform(-1, 1, size=(length, 2)).astype(np.float32),
+                rewards=rng.normal(size=length).astype(np.float32),
+                next_observations=states[1:],
+                terminals=terminals,
+                timeouts=timeouts,
+            )
+        )
+    arrays = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    return OfflineDataset(**arrays, metadata={"env_id": "Toy-v0", "kind": "test"})
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Small networks on a shared 2-core machine: one thread is ~15x faster than two here."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def minari_root(tmp_path, monkeypatch):
+    root = tmp_path / "minari"
+    root.mkdir()
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    return root
+
+
+def _assert_same_arrays(a: OfflineDataset, b: OfflineDataset) -> None:
+    for name, value in a.to_dict().items():
+        other = getattr(b, name)
+        assert other.dtype == value.dtype, name
+        np.testing.assert_array_equal(other, value, err_msg=name)
+
+
+# ---------------------------------------------------------------------------------------------- round trips
+def test_hdf5_npz_minari_round_trip_gives_equal_arrays(tmp_path, minari_root):
+    from sb3_dcrl.datasets.minari_io import save_minari
+
+    data = make_dataset("Hopper-v5", "random", n_transitions=300, seed=3, n_envs=2, progress_bar=False)
+    save_hdf5(data, tmp_path / "d.hdf5")
+    save_npz(data, tmp_path / "d.npz")
+    save_minari(data, "test/hopper-random-v0")
+    from_hdf5 = load_dataset(tmp_path / "d.hdf5")
+    from_npz = load_dataset(str(tmp_path / "d.npz"))
+    from_minari = load_dataset("minari:test/hopper-random-v0")
+    for loaded in (from_hdf5, from_npz, from_minari):
+        _assert_same_arrays(data, loaded)
+        assert loaded.metadata["kind"] == "random"
+        assert loaded.metadata["env_id"] == "Hopper-v5"
+    with h5py.File(tmp_path / "d.hdf5", "r") as f:
+        assert {"observations", "actions", "rewards", "terminals", "timeouts", "next_observations"} <= set(f.keys())
+
+
+def test_minari_splits_broken_observation_chains(minari_root):
+    from sb3_dcrl.datasets.minari_io import load_minari, save_minari
+
+    data = _toy_dataset()
+    # Break the chain inside episode 0: Minari must store the rest as a new episode.
+    data.next_observations[0] += 1.0
+    save_minari(data, "toy-v0")
+    back = load_minari("toy-v0")
+    for name in ("observations", "actions", "rewards", "next_observations", "terminals"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(data, name), err_msg=name)
+    expected_timeouts = data.timeouts.copy()
+    expected_timeouts[0] = True
+    np.testing.assert_array_equal(back.timeouts, expected_timeouts)
+
+
+def test_missing_minari_dataset_says_how_to_create_it(minari_root):
+    with pytest.raises(FileNotFoundError, match=r"python -m sb3_dcrl\.datasets make .*--format minari --out nothere-v0"):
+        load_dataset("minari:nothere-v0")
+
+
+def test_save_minari_refuses_existing_without_overwrite(minari_root):
+    from sb3_dcrl.datasets.minari_io import save_minari
+
+    save_minari(_toy_dataset(), "twice-v0")
+    with pytest.raises(FileExistsError, match="twice-v0"):
+        save_minari(_toy_dataset(seed=1), "twice-v0")
+    save_minari(_toy_dataset(seed=1), "twice-v0", overwrite=True)
+    _assert_same_arrays(_toy_dataset(seed=1), load_dataset("minari:twice-v0"))
+    assert not [p for p in minari_root.iterdir() if p.name.startswith(".tmp")]
+
+
+# ---------------------------------------------------------------------------------------------- D4RL layout
+def _d4rl_qlearning_dataset(dataset: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """D4RL's ``qlearning_dataset`` loop (terminate_on_end=False, with timeouts), for reference."""
+    out: dict[str, list] = {k: [] for k in ("observations", "actions", "next_observations", "rewards", "terminals")}
+    for i in range(len(dataset["rewards"]) - 1):
+        if dataset["timeouts"][i]:
+            continue
+        out["observations"].append(dataset["observations"][i])
+        out["next_observations"].append(dataset["observations"][i + 1])
+        out["actions"].append(dataset["actions"][i])
+        out["rewards"].append(dataset["rewards"][i])
+        out["terminals"].append(bool(dataset["terminals"][i]))
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def _write_d4rl_file(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    with h5py.File(path, "w") as f:
+        for key, value in arrays.items():
+            f.create_dataset(key, data=value)
+
+
+def test_d4rl_layout_without_next_observations(tmp_path):
+    # Three episodes as D4RL stores them: each step's observation, no next observation.
+    # Episode A: 4 steps, times out; B: 3 steps, terminates; C: 3 steps, times out at the file end.
+    n = 10
+    obs = np.arange(n * 2, dtype=np.float32).reshape(n, 2)
+    terminals = np.zeros(n, dtype=bool)
+    timeouts = np.zeros(n, dtype=bool)
+    timeouts[3] = True
+    terminals[6] = True
+    timeouts[9] = True
+    arrays = {
+        "observations": obs,
+        "actions": np.linspace(-1, 1, n, dtype=np.float32)[:, None],
+        "rewards": np.arange(n, dtype=np.float32),
+        "terminals": terminals,
+        "timeouts": timeouts,
+    }
+    _write_d4rl_file(tmp_path / "d4rl.hdf5", arrays)
+    data = load_hdf5(tmp_path / "d4rl.hdf5")
+    reference = _d4rl_qlearning_dataset(arrays)
+    for key, value in reference.items():
+        np.testing.assert_array_equal(getattr(data, key), value.astype(getattr(data, key).dtype), err_msg=key)
+    # Kept steps: 0 1 2 | 4 5 6 | 7 8 ; the time-out steps 3 and 9 are dropped.
+    np.testing.assert_array_equal(data.rewards, [0, 1, 2, 4, 5, 6, 7, 8])
+    np.testing.assert_array_equal(data.next_observations[2], obs[3])  # s' of step 2 is the time-out step's state
+    np.testing.assert_array_equal(data.terminals, [0, 0, 0, 0, 0, 1, 0, 0])
+    # Episode ends survive: step 2 (before a dropped time-out) and the last kept step are time-outs.
+    np.testing.assert_array_equal(data.timeouts, [0, 0, 1, 0, 0, 0, 0, 1])
+    np.testing.assert_array_equal(data.episode_returns(), [0 + 1 + 2, 4 + 5 + 6, 7 + 8])
+
+
+def test_d4rl_layout_drops_the_last_step_even_when_terminal(tmp_path):
+    arrays = {
+        "observations": np.arange(8, dtype=np.float32).reshape(4, 2),
+        "actions": np.zeros((4, 1), dtype=np.float32),
+        "rewards": np.ones(4, dtype=np.float32),
+        "terminals": np.array([0, 0, 0, 1], dtype=bool),
+        "timeouts": np.zeros(4, dtype=bool),
+    }
+    _write_d4rl_file(tmp_path / "t.hdf5", arrays)
+    data = load_hdf5(tmp_path / "t.hdf5")
+    assert len(data) == len(_d4rl_qlearning_dataset(arrays)["rewards"]) == 3
+    assert not data.terminals.any() and data.timeouts[-1]
+
+
+def test_d4rl_layout_without_timeouts_key(tmp_path):
+    arrays = {
+        "observations": np.arange(10, dtype=np.float32).reshape(5, 2),
+        "actions": np.zeros((5, 1), dtype=np.float32),
+        "rewards": np.ones(5, dtype=np.float32),
+        "terminals": np.array([0, 1, 0, 0, 0], dtype=bool),
+    }
+    _write_d4rl_file(tmp_path / "old.hdf5", arrays)
+    data = load_hdf5(tmp_path / "old.hdf5")
+    assert len(data) == 4
+    np.testing.assert_array_equal(data.next_observations, arrays["observations"][1:])
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("suffix", [".hdf5", ".npz"])
+def test_loaders_refuse_missing_keys(tmp_path, suffix):
+    arrays = _toy_dataset().to_dict()
+    del arrays["actions"]
+    path = tmp_path / f"bad{suffix}"
+    if suffix == ".npz":
+        np.savez(path, **arrays)
+    else:
+        _write_d4rl_file(path, arrays)
+    with pytest.raises(DatasetError, match="actions"):
+        load_dataset(path)
+
+
+@pytest.mark.parametrize("suffix", [".hdf5", ".npz"])
+def test_loaders_refuse_length_mismatch(tmp_path, suffix):
+    arrays = _toy_dataset().to_dict()
+    arrays["rewards"] = arrays["rewards"][:-2]
+    path = tmp_path / f"bad{suffix}"
+    if suffix == ".npz":
+        np.savez(path, **arrays)
+    else:
+        _write_d4rl_file(path, arrays)
+    with pytest.raises(DatasetError, match="rewards"):
+        load_dataset(path)
+
+
+@pytest.mark.parametrize("suffix", [".hdf5", ".npz"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("field", ["observations", "rewards", "next_observations"])
+def test_loaders_refuse_nan_and_inf(tmp_path, suffix, bad, field):
+    arrays = _toy_dataset().to_dict()
+    arrays[field] = arrays[field].copy()
+    arrays[field].reshape(-1)[3] = bad
+    path = tmp_path / f"bad{suffix}"
+    if suffix == ".npz":
+        np.savez(path, **arrays)
+    else:
+        _write_d4rl_file(path, arrays)
+    with pytest.raises(DatasetError, match=f"'{field}'.*NaN or inf"):
+        load_dataset(path)
+
+
+def test_unknown_spec_and_missing_file():
+    with pytest.raises(FileNotFoundError, match="not found"):
+        load_dataset("/nonexistent/file.hdf5")
+    with pytest.raises(FileNotFoundError, match="Unknown dataset"):
+        load_dataset("no-such-dataset-name")
+
+
+# ---------------------------------------------------------------------------------------------- safe writes
+def test_save_refuses_to_overwrite(tmp_path):
+    data = _toy_dataset()
+    save_hdf5(data, tmp_path / "d.hdf5")
+    with pytest.raises(FileExistsError, match="overwrite"):
+        save_hdf5(_toy_dataset(seed=5), tmp_path / "d.hdf5")
+    _assert_same_arrays(data, load_hdf5(tmp_path / "d.hdf5"))
+    save_hdf5(_toy_dataset(seed=5), tmp_path / "d.hdf5", overwrite=True)
+    _assert_same_arrays(_toy_dataset(seed=5), load_hdf5(tmp_path / "d.hdf5"))
+
+
+@pytest.mark.parametrize("fmt", ["hdf5", "npz"])
+def test_interrupted_write_leaves_no_file(tmp_path, monkeypatch, fmt):
+    """A KeyboardInterrupt in the middle of writing leaves neither the target nor a temporary file."""
+    data = _toy_dataset()
+    if fmt == "hdf5":
+        original = h5py.Group.create_dataset
+        calls = {"n": 0}
+
+        def interrupt_on_third(self, *args, **kwargs):
+            calls["n"] += 1
+            if calls["n"] == 3:
+                raise KeyboardInterrupt
+            return original(self, *args, **kwargs)
+
+        monkeypatch.setattr(h5py.Group, "create_dataset", interrupt_on_third)
+    else:
+
+        def interrupt(*args, **kwargs):
+            Path(args[0]).write_bytes(b"partial")  # what a killed np.savez would leave behind
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(np, "savez", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        (save_hdf5 if fmt == "hdf5" else save_npz)(data, tmp_path / f"d.{fmt}")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_refuses_to_overwrite_without_flag(tmp_path, capsys):
+    out = tmp_path / "r.hdf5"
+    args = ["make", "--env", "Hopper-v5", "--kind", "random", "--transitions", "120", "--n-envs", "2", "--out", str(out)]
+    assert cli_main([*args, "--no-progress"]) == 0
+    first = load_hdf5(out)
+    assert len(first) == 120
+    assert cli_main([*args, "--no-progress", "--seed", "7"]) == 2
+    assert "already exists" in capsys.readouterr().err
+    _assert_same_arrays(first, load_hdf5(out))
+    assert cli_main([*args, "--no-progress", "--seed", "7", "--overwrite"]) == 0
+    assert not np.array_equal(load_hdf5(out).observations, first.observations)
+
+
+def test_cli_info_and_list(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("SB3_DCRL_DATA", str(tmp_path))
+    data = _toy_dataset()
+    data.metadata["env_id"] = "Hopper-v5"
+    save_hdf5(data, tmp_path / "hopper-random-v5.hdf5")
+    assert cli_main(["info", str(tmp_path / "hopper-random-v5.hdf5")]) == 0
+    out = capsys.readouterr().out
+    assert f"transitions:   {len(data)}" in out
+    returns = data.episode_returns()
+    assert f"mean {np.mean(returns):.1f}" in out
+    assert f"normalised:    {normalized_score('Hopper-v5', np.mean(returns)):.1f}" in out
+    assert cli_main(["list"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert any(line.startswith("hopper-random-v5") and "present" in line for line in lines)
+    assert any(line.startswith("hopper-medium-v5") and "missing" in line for line in lines)
+
+
+# ---------------------------------------------------------------------------------------------- registry
+def test_registered_name_missing_gives_make_command(tmp_path, monkeypatch):
+    monkeypatch.setenv("SB3_DCRL_DATA", str(tmp_path))
+    from sb3_dcrl.datasets import locomotion
+
+    locomotion.register_locomotion_datasets()  # re-register with this data folder
+    path = tmp_path / "walker2d-medium-replay-v5.hdf5"
+    expected = f"python -m sb3_dcrl.datasets make --env Walker2d-v5 --kind medium-replay --out {path}"
+    with pytest.raises(FileNotFoundError) as info:
+        load_dataset("walker2d-medium-replay-v5")
+    assert expected in str(info.value)
+    save_hdf5(_toy_dataset(), tmp_path / "walker2d-medium-replay-v5.hdf5")
+    loaded = load_dataset("walker2d-medium-replay-v5")
+    assert loaded.metadata["name"] == "walker2d-medium-replay-v5"
+
+
+def test_all_locomotion_names_registered():
+    from sb3_dcrl.datasets import registered_datasets
+
+    names = registered_datasets()
+    for task in ("hopper", "halfcheetah", "walker2d", "ant"):
+        for kind in ("random", "medium", "expert", "medium-replay", "medium-expert"):
+            assert f"{task}-{kind}-v5" in names
+
+
+# ---------------------------------------------------------------------------------------------- scores
+def test_normalized_score_hand_computed():
+    # hopper: random -20.272305, expert 3234.3 (D4RL)
+    assert normalized_score("Hopper-v5", 3234.3) == pytest.approx(100.0)
+    assert normalized_score("hopper-medium-v5", -20.272305) == pytest.approx(0.0)
+    assert normalized_score("Hopper-v5", 1108.7) == pytest.approx(100 * (1108.7 + 20.272305) / 3254.572305)
+    assert normalized_score("Hopper-v5", 1108.7) == pytest.approx(34.689, abs=1e-3)
+    # walker2d: (4592.3 - 1.629008); halfcheetah: (12135 + 280.178953); ant: (3879.7 + 325.6)
+    assert normalized_score("Walker2d-v5", 3898.9) == pytest.approx(100 * (3898.9 - 1.629008) / 4590.670992)
+    assert normalized_score("halfcheetah-medium-replay-v5", 5133.8) == pytest.approx(43.607, abs=1e-3)
+    assert normalized_score("Ant-v5", 0.0) == pytest.approx(100 * 325.6 / 4205.3)
+    scores = normalized_score("Hopper-v5", [3234.3, -20.272305])
+    np.testing.assert_allclose(scores, [100.0, 0.0], atol=1e-9)
+
+
+def test_reference_scores_fallback_to_metadata():
+    assert task_family("Walker2d-v5") == "walker2d" and task_family("ToyCarTracking-v0") is None
+    assert reference_scores("hopper-expert-v2") == D4RL_REF_SCORES["hopper"]
+    assert normalized_score("ToyCarTracking-v0", 5.0, {"ref_min_score": 0.0, "ref_max_score": 10.0}) == 50.0
+    with pytest.raises(KeyError, match="ref_min_score"):
+        normalized_score("ToyCarTracking-v0", 5.0)
+
+
+def test_evaluate_normalized_with_random_model():
+    from sb3_dcrl.datasets.scores import evaluate_normalized
+
+    class Fixed:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.zeros((len(obs), 3), dtype=np.float32), None
+
+    result = evaluate_normalized(Fixed(), "hopper-medium-v5", n_episodes=2)
+    assert result["score_mean"] == pytest.approx(normalized_score("Hopper-v5", result["return_mean"]))
+
+
+# ---------------------------------------------------------------------------------------------- generation
+def _check_contiguous(data: OfflineDataset) -> None:
+    ends = data.terminals | data.timeouts
+    same = np.all(data.next_observations[:-1] == data.observations[1:], axis=1)
+    assert np.all(same[~ends[:-1]]), "next_observations must chain within an episode"
+    assert ends[-1]
+
+
+def test_make_random_dataset_hopper():
+    data = make_dataset("Hopper-v5", "random", n_transitions=400, seed=1, n_envs=4, progress_bar=False)
+    assert len(data) == 400
+    _check_contiguous(data)
+    env = gym.make("Hopper-v5")
+    data.check_spaces(env.observation_space, env.action_space)
+    assert data.terminals.sum() > 5  # random hopper falls within a few dozen steps
+    meta = data.metadata
+    assert meta["kind"] == "random" and meta["env_id"] == "Hopper-v5"
+    assert meta["behavior_policy"]["algo"] == "uniform-random"
+    assert {"gymnasium", "mujoco", "stable_baselines3", "numpy"} <= set(meta["versions"])
+    stats = meta["return_statistics"]
+    complete = data.episode_returns()[:-1] if meta["last_episode_cut"] else data.episode_returns()
+    assert stats["episodes"] == len(complete)
+    assert stats["return_mean"] == pytest.approx(np.mean(complete))
+    assert (meta["ref_min_score"], meta["ref_max_score"]) == D4RL_REF_SCORES["hopper"]
+    again = make_dataset("Hopper-v5", "random", n_transitions=400, seed=1, n_envs=4, progress_bar=False)
+    _assert_same_arrays(data, again)
+
+
+def test_collect_transitions_records_true_final_observations():
+    """At a termination the stored s' is the env's last state, not the reset state of the next episode."""
+    env = gym.make("Pendulum-v1", max_episode_steps=20)
+    data = collect_transitions(
+        "Pendulum-v1",
+        random_policy(env, seed=0),
+        70,
+        seed=0,
+        n_envs=3,
+        env_kwargs={"max_episode_steps": 20},
+        progress_bar=False,
+    )
+    assert len(data) == 70
+    _check_contiguous(data)
+    # Pendulum never terminates; its 20-step time limit gives time-outs every 20 steps.
+    assert not data.terminals.any()
+    np.testing.assert_array_equal(np.flatnonzero(data.timeouts), [19, 39, 59, 69])
+    # s' of a time-out step is the pendulum state one step on: |theta_dot| <= 8 and cos^2 + sin^2 = 1.
+    final = data.next_observations[data.timeouts]
+    np.testing.assert_allclose(final[:, 0] ** 2 + final[:, 1] ** 2, 1.0, atol=1e-5)
+    assert not any(np.array_equal(final[i], data.observations[j]) for i in range(3) for j in (20, 40, 60))
+
+
+def test_make_dataset_with_sb3_policy_zip(tmp_path):
+    from stable_baselines3 import SAC
+
+    env = gym.make("Pendulum-v1")
+    model = SAC("MlpPolicy", env, policy_kwargs={"net_arch": [8]}, learning_starts=10, seed=0, device="cpu")
+    model.learn(64)
+    model.save(tmp_path / "pendulum_sac.zip")
+    kwargs = {"n_transitions": 250, "seed": 2, "n_envs": 2, "progress_bar": False}
+    data = make_dataset("Pendulum-v1", "medium", policy=tmp_path / "pendulum_sac.zip", **kwargs)
+    assert len(data) == 250
+    _check_contiguous(data)
+    # Deterministic by default: the stored actions are the policy's own deterministic actions.
+    expected, _ = SAC.load(tmp_path / "pendulum_sac.zip", device="cpu").predict(data.observations, deterministic=True)
+    np.testing.assert_allclose(data.actions, expected, atol=1e-5)
+    assert data.metadata["behavior_policy"]["algo"] == "SAC"
+    assert data.metadata["behavior_policy"]["path"] == str((tmp_path / "pendulum_sac.zip").resolve())
+    noisy = make_dataset("Pendulum-v1", "medium", policy=tmp_path / "pendulum_sac.zip", noise_std=0.3, **kwargs)
+    assert not np.allclose(noisy.actions[:5], data.actions[:5])
+    assert np.all(np.abs(noisy.actions) <= 2.0)
+    mixed = make_dataset(
+        "Pendulum-v1",
+        "medium-expert",
+        policy=tmp_path / "pendulum_sac.zip",
+        expert_policy=tmp_path / "pendulum_sac.zip",
+        **kwargs,
+    )
+    assert len(mixed) == 250 and mixed.timeouts[124]
+    assert set(mixed.metadata["parts"]) == {"medium", "expert"}
+
+
+def test_policy_with_wrong_spaces_is_refused(tmp_path):
+    from stable_baselines3 import SAC
+
+    SAC("MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs={"net_arch": [8]}, device="cpu").save(tmp_path / "p.zip")
+    with pytest.raises(
+        DatasetError, match=r"Space mismatch: .*p\.zip.* expects observations of shape \(3,\), Hopper-v5 gives \(11,\)"
+    ):
+        make_dataset("Hopper-v5", "medium", policy=tmp_path / "p.zip", n_transitions=10, progress_bar=False)
+    with pytest.raises(DatasetError, match="not a Stable-Baselines3 model zip"):
+        (tmp_path / "junk.zip").write_bytes(b"not a zip")
+        make_behavior_policy(tmp_path / "junk.zip", gym.make("Pendulum-v1"))
+
+
+def test_obs_norm_file(tmp_path):
+    np.savez(tmp_path / "n.npz", mean=np.array([1.0, 2.0]), var=np.array([4.0, 0.25]), clip_obs=3.0, epsilon=0.0)
+    normalize = load_obs_norm(tmp_path / "n.npz")
+    np.testing.assert_allclose(normalize(np.array([[3.0, 2.5], [100.0, 2.0]])), [[1.0, 1.0], [3.0, 0.0]])
+    with pytest.raises(DatasetError, match="dimension 2"):
+        normalize(np.zeros((1, 3)))
+
+
+def test_train_sac_replay_buffer_dataset():
+    _, replay, summary = train_sac(
+        "Pendulum-v1",
+        max_steps=260,
+        target_return=None,
+        learning_starts=200,
+        eval_freq=10_000,
+        progress_bar=False,
+        sac_kwargs={"policy_kwargs": {"net_arch": [16]}},
+    )
+    assert len(replay) == 260 and summary["steps"] == 260
+    _check_contiguous(replay)
+    # Pendulum's 200-step limit: one time-out at step 199, and the cut run ends in a time-out.
+    np.testing.assert_array_equal(np.flatnonzero(replay.timeouts), [199, 259])
+    assert replay.metadata["last_episode_cut"]
+    assert np.all(np.abs(replay.actions) <= 2.0) and np.abs(replay.actions).max() > 1.0  # env units, not [-1, 1]
+
+
+def test_bad_kind_is_refused():
+    with pytest.raises(ValueError, match="Unknown dataset kind 'mediocre'"):
+        make_dataset("Hopper-v5", "mediocre")
+
+
+def test_metadata_is_json(tmp_path):
+    data = make_dataset("Pendulum-v1", "random", n_transitions=50, n_envs=1, progress_bar=False)
+    save_hdf5(data, tmp_path / "p.hdf5")
+    with h5py.File(tmp_path / "p.hdf5", "r") as f:
+        meta = json.loads(f["metadata"].attrs["json"])
+    assert meta["kind"] == "random" and meta["env_id"] == "Pendulum-v1"
+    assert meta["source"] == "sb3_dcrl.datasets.generate"
