@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     make.add_argument("--n-envs", type=int, default=8, help="environments rolled out side by side (default 8)")
     make.add_argument("--target-return", type=float, default=None, help="medium level at which SAC training stops")
+    make.add_argument(
+        "--learning-starts", type=int, default=10_000, help="random steps before SAC's first update (default 10000)"
+    )
     make.add_argument("--train-steps", type=int, default=1_000_000, help="cap on SAC training steps (default 1M)")
     make.add_argument(
         "--time-limit", type=float, default=None, help="stop each rollout after this many minutes, keeping what was collected"
@@ -62,9 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("list", help="show the registered dataset names and whether their files exist")
 
-    info = sub.add_parser("info", help="print statistics of a dataset (path, minari:<id> or registered name)")
-    info.add_argument("spec")
+    info = sub.add_parser("info", help="print statistics of datasets (paths, minari:<id> or registered names)")
+    info.add_argument("spec", nargs="+")
     info.add_argument("--json", action="store_true", help="print the metadata as JSON as well")
+    info.add_argument("--markdown", action="store_true", help="print one Markdown table row per dataset")
     return parser
 
 
@@ -106,6 +110,7 @@ def cmd_make(args: argparse.Namespace, argv: Sequence[str]) -> int:
         n_envs=args.n_envs,
         target_return=args.target_return,
         train_steps=args.train_steps,
+        learning_starts=args.learning_starts,
         progress_bar=not args.no_progress,
         time_limit_s=None if args.time_limit is None else 60.0 * args.time_limit,
     )
@@ -170,14 +175,42 @@ def describe(data: object) -> str:
     return "\n".join(lines)
 
 
+MARKDOWN_HEADER = (
+    "| dataset | transitions | episodes | return mean | return std | normalised score | build time (s) |\n"
+    "|---|---|---|---|---|---|---|"
+)
+
+
+def markdown_row(name: str, data: object) -> str:
+    """One row of the docs' dataset table: statistics over complete episodes, D4RL-normalised mean."""
+    from sb3_dcrl.datasets.generate import complete_episode_returns
+    from sb3_dcrl.datasets.offline import OfflineDataset
+    from sb3_dcrl.datasets.scores import normalized_score
+
+    assert isinstance(data, OfflineDataset)
+    returns = complete_episode_returns(data)
+    try:
+        score = f"{normalized_score(str(data.metadata.get('env_id', name)), float(np.mean(returns)), data.metadata):.1f}"
+    except KeyError:
+        score = "n/a"
+    build = data.metadata.get("build_time_s", "n/a")
+    return f"| {name} | {len(data)} | {len(returns)} | {np.mean(returns):.1f} | {np.std(returns):.1f} | {score} | {build} |"
+
+
 def cmd_info(args: argparse.Namespace) -> int:
-    """Print the statistics (and optionally the metadata) of a dataset."""
+    """Print the statistics (and optionally the metadata) of each dataset."""
     from sb3_dcrl.datasets.loaders import load_dataset
 
-    data = load_dataset(args.spec)
-    print(describe(data))
-    if args.json:
-        print(json.dumps(data.metadata, indent=2, default=str))
+    if args.markdown:
+        print(MARKDOWN_HEADER)
+    for spec in args.spec:
+        data = load_dataset(spec)
+        if args.markdown:
+            print(markdown_row(Path(spec).stem if Path(spec).suffix else spec, data))
+            continue
+        print(describe(data))
+        if args.json:
+            print(json.dumps(data.metadata, indent=2, default=str))
     return 0
 
 

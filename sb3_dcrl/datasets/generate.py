@@ -476,6 +476,7 @@ def make_dataset(
     n_envs: int = 8,
     target_return: float | None = None,
     train_steps: int = 1_000_000,
+    learning_starts: int = 10_000,
     progress_bar: bool = True,
     env_kwargs: dict[str, Any] | None = None,
     time_limit_s: float | None = None,
@@ -500,6 +501,7 @@ def make_dataset(
         ``medium`` without a policy); default: the return of ``policy`` measured on 10 episodes,
         else :func:`medium_target_return`
     :param train_steps: cap on environment steps of a SAC run the tool trains itself
+    :param learning_starts: random-action steps before SAC's first update (RL-Zoo's MuJoCo value by default)
     :param progress_bar: show progress bars
     :param env_kwargs: passed to ``gym.make``
     :param time_limit_s: per rollout, stop after this many seconds with what was collected
@@ -524,7 +526,9 @@ def make_dataset(
             level = None
             if kind == "medium":
                 level = target_return if target_return is not None else medium_target_return(env_id)
-            policy, _, training = train_sac(env_id, train_steps, level, seed=seed, progress_bar=progress_bar)
+            policy, _, training = train_sac(
+                env_id, train_steps, level, seed=seed, learning_starts=learning_starts, progress_bar=progress_bar
+            )
         build = _policy_for(env_id, policy, obs_norm, deterministic, noise_std, seed)
         data = collect_transitions(env_id, build, n_transitions, seed, desc=f"{env_id} {kind}", **common)
     elif kind == "medium-replay":
@@ -542,7 +546,9 @@ def make_dataset(
             target_return = policy_stats["return_mean"]
         if target_return is None:
             target_return = medium_target_return(env_id)
-        _, data, training = train_sac(env_id, train_steps, target_return, seed=seed, progress_bar=progress_bar)
+        _, data, training = train_sac(
+            env_id, train_steps, target_return, seed=seed, learning_starts=learning_starts, progress_bar=progress_bar
+        )
         data.metadata["behavior_policy"] = {"algo": "SAC", "replay_buffer": True, "medium_policy": _path_or_none(policy)}
         if policy_stats is not None:
             training["medium_policy_return"] = policy_stats
@@ -555,6 +561,7 @@ def make_dataset(
             "n_envs": n_envs,
             "target_return": target_return,
             "train_steps": train_steps,
+            "learning_starts": learning_starts,
             "progress_bar": progress_bar,
             "env_kwargs": env_kwargs,
             "time_limit_s": time_limit_s,
