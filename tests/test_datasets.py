@@ -55,17 +55,6 @@ def _toy_dataset(n_episodes: int = 4, seed: int = 0) -> OfflineDataset:
     return OfflineDataset(**arrays, metadata={"env_id": "Toy-v0", "kind": "test"})
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Small networks on a shared 2-core machine: one thread is ~15x faster than two here."""
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture
 def minari_root(tmp_path, monkeypatch):
     root = tmp_path / "minari"
