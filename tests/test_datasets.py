@@ -508,3 +508,39 @@ def test_metadata_is_json(tmp_path):
         meta = json.loads(f["metadata"].attrs["json"])
     assert meta["kind"] == "random" and meta["env_id"] == "Pendulum-v1"
     assert meta["source"] == "sb3_dcrl.datasets.generate"
+
+
+def test_train_sac_stops_at_the_target_return():
+    _, replay, summary = train_sac(
+        "Pendulum-v1",
+        max_steps=1_000,
+        target_return=-1e9,  # any evaluation reaches it: the run stops at the first one
+        learning_starts=50,
+        eval_freq=120,
+        n_eval_episodes=1,
+        progress_bar=False,
+        sac_kwargs={"policy_kwargs": {"net_arch": [16]}},
+    )
+    assert summary["target_reached"] and summary["steps"] == 120
+    # SB3 checks the callbacks before it stores the step that triggered the stop.
+    assert len(replay) == 119 and replay.timeouts[-1]
+
+
+BEHAVIOR_POLICIES = Path("/work/shared/behavior_policies")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    not (BEHAVIOR_POLICIES / "manifest.json").is_file(), reason="project behavior policies not on this machine"
+)
+def test_acceptance_hopper_medium_matches_manifest_return(tmp_path):
+    """Issue 3's acceptance command: mean episode return within 10% of the manifest's."""
+    manifest = {entry["file"]: entry for entry in json.loads((BEHAVIOR_POLICIES / "manifest.json").read_text())}
+    out = tmp_path / "h.hdf5"
+    argv = ["make", "--env", "Hopper-v5", "--kind", "medium", "--policy", str(BEHAVIOR_POLICIES / "sac_hopper.zip")]
+    assert cli_main([*argv, "--transitions", "20000", "--out", str(out), "--no-progress"]) == 0
+    with h5py.File(out, "r") as f:
+        assert {"observations", "actions", "rewards", "terminals", "timeouts", "next_observations"} <= set(f.keys())
+    mean_return = load_hdf5(out).metadata["return_statistics"]["return_mean"]
+    expected = manifest["sac_hopper.zip"]["deterministic_return_mean"]
+    assert abs(mean_return - expected) <= 0.1 * expected

@@ -380,7 +380,9 @@ def train_sac(
     (or when ``target_return`` is None, as for an expert run).
 
     :return: the model, its replay buffer as an :class:`OfflineDataset` (env action units) and
-        a summary (steps run, whether the target was reached, last evaluation returns)
+        a summary (steps run, whether the target was reached, last evaluation returns). A run
+        stopped by the target holds ``steps - 1`` transitions: SB3 runs the callbacks before it
+        stores the step that triggered the stop.
     """
     import torch as th
     from stable_baselines3 import SAC
