@@ -544,3 +544,12 @@ def test_acceptance_hopper_medium_matches_manifest_return(tmp_path):
     mean_return = load_hdf5(out).metadata["return_statistics"]["return_mean"]
     expected = manifest["sac_hopper.zip"]["deterministic_return_mean"]
     assert abs(mean_return - expected) <= 0.1 * expected
+
+
+def test_cli_writes_minari(minari_root, capsys):
+    args = ["make", "--env", "Hopper-v5", "--kind", "random", "--transitions", "100", "--n-envs", "2"]
+    assert cli_main([*args, "--format", "minari", "--out", "cli/hopper-random-v0", "--no-progress"]) == 0
+    data = load_dataset("minari:cli/hopper-random-v0")
+    assert len(data) == 100 and data.metadata["kind"] == "random"
+    assert cli_main([*args, "--format", "minari", "--out", "cli/hopper-random-v0", "--no-progress"]) == 2
+    assert "already exists" in capsys.readouterr().err
