@@ -20,9 +20,10 @@ dataset is a sequence of contiguous episodes.
 
 Sampling of the behavior policy: by default its **deterministic** action, with no added noise.
 The behavior policies' published returns are those of the deterministic policy, and measured
-here (Hopper-v5, 20k transitions) sampling SAC's own Gaussian raises the return of the "medium"
-SAC policy from about 1150 to 1600, while Gaussian noise of std 0.1 (half action range) cuts
-the "expert" ARS policy from 3290 to about 1700: either would move a dataset off its level.
+here (Hopper-v5, 20k transitions, commands in ``docs/datasets.md``) sampling SAC's own Gaussian
+raises the mean return of the "medium" SAC policy from 1195 to 1615, while Gaussian noise of
+std 0.1 (half action ranges) cuts the "expert" ARS policy from 3293 to 1701: either would move
+a dataset off its level.
 ``deterministic=False`` samples a stochastic policy (SAC, TQC, PPO) as D4RL's SAC behavior
 policies did; ``noise_std`` adds clipped Gaussian noise, in units of half the action range.
 """
@@ -53,8 +54,7 @@ KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert")
 #: Policy module prefix -> (module, class) of the algorithm that saves it.
 _ALGO_BY_POLICY_MODULE = {
     "stable_baselines3.sac": ("stable_baselines3", "SAC"),
-    "stable_baselines3.td3": ("stable_baselines3", "TD3"),
-    "stable_baselines3.ddpg": ("stable_baselines3", "DDPG"),
+    "stable_baselines3.td3": ("stable_baselines3", "TD3"),  # DDPG saves TD3 policies too
     "stable_baselines3.ppo": ("stable_baselines3", "PPO"),
     "stable_baselines3.a2c": ("stable_baselines3", "A2C"),
     "sb3_contrib.ars": ("sb3_contrib", "ARS"),
