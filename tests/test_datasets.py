@@ -172,6 +172,13 @@ def test_d4rl_layout_without_next_observations(tmp_path):
     np.testing.assert_array_equal(data.episode_returns(), [0 + 1 + 2, 4 + 5 + 6, 7 + 8])
 
 
+def test_d4rl_layout_derivation_can_be_forbidden(tmp_path):
+    arrays = {key: value for key, value in _toy_dataset().to_dict().items() if key != "next_observations"}
+    _write_d4rl_file(tmp_path / "d.hdf5", arrays)
+    with pytest.raises(DatasetError, match="next_observations"):
+        load_hdf5(tmp_path / "d.hdf5", derive_next_observations=False)
+
+
 def test_d4rl_layout_drops_the_last_step_even_when_terminal(tmp_path):
     arrays = {
         "observations": np.arange(8, dtype=np.float32).reshape(4, 2),

@@ -81,6 +81,10 @@ def load_hdf5(path: str | os.PathLike, derive_next_observations: bool | None = N
     derive = (not has_next) if derive_next_observations is None else derive_next_observations
     if derive:
         arrays = _derive_next_observations(arrays)
+    elif not has_next:
+        raise DatasetError(
+            f"HDF5 file '{path}' lacks the key 'next_observations' and derive_next_observations=False forbids deriving it."
+        )
     metadata.setdefault("source", str(path))
     return OfflineDataset(**arrays, metadata=metadata)
 
