@@ -560,3 +560,15 @@ def test_cli_writes_minari(minari_root, capsys):
     assert len(data) == 100 and data.metadata["kind"] == "random"
     assert cli_main([*args, "--format", "minari", "--out", "cli/hopper-random-v0", "--no-progress"]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+def test_registered_file_error_uses_the_current_data_dir(tmp_path, monkeypatch) -> None:
+    """The make command in the error follows $SB3_DCRL_DATA even when it changes after registration."""
+    from sb3_dcrl.datasets import load_dataset
+
+    monkeypatch.setenv("SB3_DCRL_DATA", str(tmp_path / "elsewhere"))
+    with pytest.raises(FileNotFoundError) as info:
+        load_dataset("walker2d-expert-v5")
+    message = str(info.value)
+    expected = tmp_path / "elsewhere" / "walker2d-expert-v5.hdf5"
+    assert f"--out {expected}" in message and "--env Walker2d-v5 --kind expert" in message

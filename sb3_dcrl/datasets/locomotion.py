@@ -26,9 +26,10 @@ def dataset_name(task: str, kind: str) -> str:
     return f"{task}-{kind}-{VERSION}"
 
 
-def make_command(task: str, kind: str) -> str:
-    """The CLI command that creates the registered file of ``task`` / ``kind``."""
-    path = data_dir() / f"{dataset_name(task, kind)}.hdf5"
+def make_command(task: str, kind: str, path: str | None = None) -> str:
+    """The CLI command that creates the registered file of ``task`` / ``kind`` (at ``path``, default in
+    :func:`data_dir`)."""
+    path = path or str(data_dir() / f"{dataset_name(task, kind)}.hdf5")
     return f"python -m sb3_dcrl.datasets make --env {GYM_TASKS[task]}-{VERSION} --kind {kind} --out {path}"
 
 
@@ -40,7 +41,8 @@ def register_locomotion_datasets() -> None:
             register_dataset(
                 name,
                 filename=f"{name}.hdf5",
-                make_command=make_command(task, kind),
+                # {path} is filled in when the error is raised, so $SB3_DCRL_DATA may change later.
+                make_command=make_command(task, kind, path="{path}"),
                 description=f"D4RL-style {kind} dataset of {GYM_TASKS[task]}-{VERSION}",
             )
 

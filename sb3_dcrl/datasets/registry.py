@@ -74,7 +74,7 @@ def resolve_registered(name: str) -> OfflineDataset:
     path = entry.path()
     assert path is not None
     if not path.is_file():
-        how = f"\nCreate it with:\n    {entry.make_command}" if entry.make_command else ""
+        how = f"\nCreate it with:\n    {entry.make_command.format(path=path)}" if entry.make_command else ""
         raise FileNotFoundError(f"Dataset '{name}' is registered but its file '{path}' does not exist.{how}")
     from sb3_dcrl.datasets.loaders import load_dataset
 
