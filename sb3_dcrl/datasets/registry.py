@@ -95,7 +95,7 @@ def _ensure_builtin() -> None:
     _BUILTIN_LOADED = True
     import importlib
 
-    for module in ("sb3_dcrl.envs.toy_car", "sb3_dcrl.datasets.locomotion"):
+    for module in ("sb3_dcrl.envs.toy_car", "sb3_dcrl.envs.go1", "sb3_dcrl.datasets.locomotion"):
         try:
             importlib.import_module(module)
         except ModuleNotFoundError as exc:

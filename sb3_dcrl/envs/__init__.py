@@ -2,7 +2,19 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from gymnasium.envs.registration import register, registry
+
+#: Go1 env ids and their keyword arguments: the training env (flat ground) and the
+#: generalisation variants, which no dataset contains (see docs/go1.md).
+GO1_ENVS: dict[str, dict[str, Any]] = {
+    "Go1-v0": {},
+    "Go1Rough-v0": {"terrain": "rough", "rough_height": 0.08},
+    "Go1Slope-v0": {"terrain": "slope", "slope_deg": 8.0},
+    "Go1LowFriction-v0": {"foot_friction": 0.25},
+    "Go1Payload-v0": {"payload_mass": 5.0},
+}
 
 
 def register_envs() -> None:
@@ -13,3 +25,7 @@ def register_envs() -> None:
             entry_point="sb3_dcrl.envs.toy_car:ToyCarTrackingEnv",
             max_episode_steps=200,
         )
+    for env_id, kwargs in GO1_ENVS.items():
+        if env_id not in registry:
+            # 1000 steps of 0.02 s: 20 s episodes.
+            register(id=env_id, entry_point="sb3_dcrl.envs.go1.env:Go1Env", max_episode_steps=1000, kwargs=kwargs)
