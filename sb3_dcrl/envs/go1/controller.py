@@ -58,15 +58,22 @@ def leg_forward_kinematics(joint_pos: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=1)
 
 
-def leg_jacobians(joint_pos: np.ndarray, eps: float = 1e-5) -> np.ndarray:
-    """Foot-position Jacobians ``(4, 3, 3)`` (d foot / d joint per leg) by central differences."""
+def leg_jacobians(joint_pos: np.ndarray) -> np.ndarray:
+    """Foot-position Jacobians ``(4, 3, 3)`` (d foot / d joint, per leg) of :func:`leg_forward_kinematics`."""
     q = np.asarray(joint_pos, dtype=np.float64).reshape(4, 3)
-    jacobian = np.zeros((4, 3, 3))
-    for j in range(3):
-        step = np.zeros((4, 3))
-        step[:, j] = eps
-        jacobian[:, :, j] = (leg_forward_kinematics(q + step) - leg_forward_kinematics(q - step)) / (2 * eps)
-    return jacobian
+    q0, q1, q2 = q[:, 0], q[:, 1], q[:, 2]
+    s0, c0 = np.sin(q0), np.cos(q0)
+    x = -THIGH_LENGTH * np.sin(q1) - CALF_LENGTH * np.sin(q1 + q2)
+    z_leg = -THIGH_LENGTH * np.cos(q1) - CALF_LENGTH * np.cos(q1 + q2)
+    y = LEG_SIDE * THIGH_OFFSET * c0 - z_leg * s0
+    z = LEG_SIDE * THIGH_OFFSET * s0 + z_leg * c0
+    dx = np.stack([np.zeros(4), z_leg, -CALF_LENGTH * np.cos(q1 + q2)], axis=1)
+    dz_leg = np.stack([np.zeros(4), -x, CALF_LENGTH * np.sin(q1 + q2)], axis=1)
+    dy = -s0[:, None] * dz_leg
+    dy[:, 0] = -z
+    dz = c0[:, None] * dz_leg
+    dz[:, 0] = y
+    return np.stack([dx, dy, dz], axis=1)
 
 
 def leg_inverse_kinematics(foot_pos: np.ndarray) -> np.ndarray:

@@ -74,12 +74,13 @@ def generate_go1_dataset(
             generate_go1_dataset(env_id, "medium", n_transitions - half, seed, progress_bar),
             generate_go1_dataset(env_id, "expert", half, seed + 1_000_000, progress_bar),
         ]
-        metadata = dict(parts[0].metadata, kind=kind, behavior_policy="medium + expert scripted trot")
-        metadata["parts"] = [p.metadata["kind"] for p in parts]
-        for key in ("return_mean", "return_std", "fall_rate", "n_episodes"):
-            metadata.pop(key, None)
-        data = OfflineDataset.concatenate(parts, metadata=metadata)
-        _add_return_statistics(data)
+        joined = dict(parts[0].metadata, kind=kind, behavior_policy="medium + expert scripted trot")
+        joined["parts"] = [p.metadata["kind"] for p in parts]
+        for key in ("return_mean", "return_std", "fall_rate", "n_episodes", "last_episode_complete"):
+            joined.pop(key, None)
+        data = OfflineDataset.concatenate(parts, metadata=joined)
+        episodes = [_complete_episodes(p, p.metadata["last_episode_complete"]) for p in parts]
+        _record_statistics(data, np.concatenate([r for r, _ in episodes]), np.concatenate([f for _, f in episodes]))
         return data
 
     settings = BEHAVIOR_KINDS[kind]
@@ -111,6 +112,8 @@ def generate_go1_dataset(
                 obs, _ = env.reset(seed=seed + episode)
             bar.update()
     env.close()
+    last_complete = bool(terminals[-1] or timeouts[-1])
+    timeouts[-1] |= not last_complete  # the dataset end cuts the last episode
 
     metadata: dict[str, Any] = {
         "env_id": env_id,
@@ -120,23 +123,27 @@ def generate_go1_dataset(
         "seed": seed,
         "versions": _versions(),
     }
+    metadata["last_episode_complete"] = last_complete
     data = OfflineDataset(observations, actions, rewards, next_observations, terminals, timeouts, metadata=metadata)
-    _add_return_statistics(data)
+    _record_statistics(data, *_complete_episodes(data, last_complete))
     return data
 
 
-def _add_return_statistics(data: OfflineDataset) -> None:
-    """Record return statistics of the complete episodes (all of them if none is complete)."""
+def _complete_episodes(data: OfflineDataset, last_complete: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Returns and fall flags of the episodes; one cut by the dataset end counts only when it is the only one."""
     returns = data.episode_returns()
-    ends = data.episode_ends
-    complete = data.terminals[ends] | data.timeouts[ends]
-    if len(returns) > 1 and not complete[-1]:
-        returns, complete = returns[:-1], complete[:-1]
+    falls = data.terminals[data.episode_ends]
+    if len(returns) > 1 and not last_complete:
+        returns, falls = returns[:-1], falls[:-1]
+    return returns, falls
+
+
+def _record_statistics(data: OfflineDataset, returns: np.ndarray, falls: np.ndarray) -> None:
     data.metadata.update(
         n_episodes=len(returns),
         return_mean=float(np.mean(returns)),
         return_std=float(np.std(returns)),
-        fall_rate=float(np.mean(data.terminals[ends][: len(returns)])),
+        fall_rate=float(np.mean(falls)),
     )
 
 

@@ -123,7 +123,9 @@ class Go1Env(gym.Env[np.ndarray, np.ndarray]):
     ) -> None:
         super().__init__()
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"Unsupported render_mode '{render_mode}': choose one of {self.metadata['render_modes']} or None.")
+            raise ValueError(
+                f"Unsupported render_mode '{render_mode}': choose one of {self.metadata['render_modes']} or None."
+            )
         ranges = np.asarray(command_ranges, dtype=np.float64)
         if ranges.shape != (3, 2) or np.any(ranges[:, 0] > ranges[:, 1]):
             raise ValueError(f"command_ranges must be three (low, high) pairs with low <= high, got {command_ranges}.")

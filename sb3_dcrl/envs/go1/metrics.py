@@ -53,7 +53,7 @@ ConstraintCost = Callable[[np.ndarray, np.ndarray], np.ndarray]
 def locomotion_metrics(
     episodes: Sequence[Sequence[Mapping[str, Any]]] | Sequence[Mapping[str, Any]],
     returns: Sequence[float] | None = None,
-    ood_costs: Sequence[Sequence[float]] | None = None,
+    ood_costs: Sequence[Sequence[float] | np.ndarray] | None = None,
 ) -> dict[str, float]:
     """Stability and effectiveness metrics from the step ``info`` dicts of a Go1 env.
 
@@ -69,9 +69,11 @@ def locomotion_metrics(
     """
     if len(episodes) == 0:
         raise ValueError("locomotion_metrics() needs at least one episode.")
+    episode_list: list[Sequence[Mapping[str, Any]]]
     if isinstance(episodes[0], Mapping):
-        episodes = [episodes]  # type: ignore[list-item]
-    episode_list: list[Sequence[Mapping[str, Any]]] = list(episodes)  # type: ignore[arg-type]
+        episode_list = [episodes]  # type: ignore[list-item]
+    else:
+        episode_list = list(episodes)  # type: ignore[arg-type]
     required = ("roll", "pitch", "lin_vel_error", "yaw_rate_error", "forward_distance", "path_length", "fallen")
     for index, episode in enumerate(episode_list):
         if len(episode) == 0:
