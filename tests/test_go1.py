@@ -282,3 +282,43 @@ def test_render_rgb_array() -> None:
         if "AssertionError" in result.stderr:
             pytest.fail(f"Rendering with MUJOCO_GL={backend} gave a wrong frame: {result.stderr[-500:]}")
     pytest.skip(f"No OpenGL backend works here (neither MUJOCO_GL=egl nor osmesa): {errors}")
+
+
+class _UniformPolicy:
+    """Uniform random actions with SB3's predict signature."""
+
+    def __init__(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        return self.rng.uniform(-1.0, 1.0, 12).astype(np.float32), state
+
+
+@needs_go1
+def test_ood_rate_with_the_dataset_constraint() -> None:
+    from sb3_dcrl.common.constraint import DatasetConstraint
+
+    data = generate_go1_dataset("Go1-v0", "expert", 500, seed=0, progress_bar=False)
+    constraint = DatasetConstraint(data, beta=2.0, action_space=gym.make("Go1-v0").action_space)
+    kwargs = {"n_episodes": 1, "seed": 0, "constraint_cost": constraint.cost, "env_kwargs": {"max_episode_steps": 100}}
+    # The noiseless trot on the dataset's first episode stays in distribution; random actions do not.
+    expert = evaluate_locomotion(TrotController(), "Go1-v0", **kwargs)
+    random = evaluate_locomotion(_UniformPolicy(0), "Go1-v0", **kwargs)
+    assert expert["ood_rate"] < 0.1
+    assert random["ood_rate"] > 0.9
+
+
+@needs_go1
+def test_exported_dcrl_policy_acts_like_predict_on_go1(tmp_path) -> None:
+    from sb3_dcrl import DCRL_DFG
+    from sb3_dcrl.export import export_policy, load_exported
+
+    data = generate_go1_dataset("Go1-v0", "medium", 300, seed=0, progress_bar=False)
+    model = DCRL_DFG("MlpPolicy", gym.make("Go1-v0"), dataset=data, batch_size=64, policy_kwargs={"net_arch": [32, 32]}, seed=0)
+    model.learn(20)
+    exported = load_exported(export_policy(model, tmp_path / "go1_policy.pt"))
+    import torch as th
+
+    with th.no_grad():
+        actions = exported(th.as_tensor(data.observations)).numpy()
+    np.testing.assert_allclose(actions, model.predict(data.observations, deterministic=True)[0], rtol=1e-5, atol=1e-5)

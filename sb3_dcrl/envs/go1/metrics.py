@@ -191,6 +191,13 @@ def metrics_table(results: Mapping[str, Mapping[str, float]], digits: int = 3) -
     names = [name for name in METRIC_NAMES if any(name in row for row in results.values())]
     lines = ["| | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for key, row in results.items():
-        cells = [f"{row[name]:.{digits}g}" if name in row else "" for name in names]
+        cells = [_format(row[name], digits) if name in row else "" for name in names]
         lines.append(f"| {key} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _format(value: float, digits: int) -> str:
+    """``digits`` significant digits, without exponents for values of 1 or more (e.g. 1000, 7.88, 0.0314)."""
+    if abs(value) >= 10 ** (digits - 1):
+        return f"{value:.0f}"
+    return f"{value:.{digits}g}" if abs(value) < 1 else f"{value:.{digits - 1 - int(np.floor(np.log10(abs(value))))}f}"

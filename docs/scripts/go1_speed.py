@@ -1,0 +1,20 @@
+"""Env steps per second of the Go1 envs while the noiseless trot walks (controller time excluded).
+
+Run: python docs/scripts/go1_speed.py
+"""
+
+import time, gymnasium as gym, sb3_dcrl
+from sb3_dcrl.envs.go1 import GO1_ENV_IDS, TrotController
+controller = TrotController()
+for env_id in GO1_ENV_IDS:
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=0)
+    step_time = 0.0
+    for _ in range(2000):
+        action, _ = controller.predict(obs, deterministic=True)
+        start = time.perf_counter()
+        obs, _, terminated, truncated, _ = env.step(action)
+        step_time += time.perf_counter() - start
+        if terminated or truncated:
+            obs, _ = env.reset()
+    print(f"{env_id}: {2000 / step_time:.0f} env steps/s")
