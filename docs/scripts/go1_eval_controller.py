@@ -3,7 +3,7 @@
 Run: python docs/scripts/go1_eval_controller.py
 """
 
-import sb3_dcrl
+import sb3_dcrl  # noqa: F401
 from sb3_dcrl.envs.go1 import GO1_ENV_IDS, TrotController, evaluate_locomotion, metrics_table
 from sb3_dcrl.envs.go1.datasets import BEHAVIOR_KINDS
 
@@ -11,5 +11,8 @@ policies = {"trot (no noise)": (TrotController(), True)}
 for kind in ("expert", "medium"):
     policies[f"{kind} behaviour"] = (TrotController(seed=0, **BEHAVIOR_KINDS[kind]), False)
 for name, (policy, deterministic) in policies.items():
-    rows = {env_id: evaluate_locomotion(policy, env_id, n_episodes=5, seed=100, deterministic=deterministic) for env_id in GO1_ENV_IDS}
+    rows = {
+        env_id: evaluate_locomotion(policy, env_id, n_episodes=5, seed=100, deterministic=deterministic)
+        for env_id in GO1_ENV_IDS
+    }
     print(f"\n{name}\n" + metrics_table(rows))

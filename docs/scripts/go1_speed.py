@@ -3,8 +3,15 @@
 Run: python docs/scripts/go1_speed.py
 """
 
-import time, gymnasium as gym, sb3_dcrl
+import os
+import time
+import timeit
+
+import gymnasium as gym
+
+import sb3_dcrl  # noqa: F401
 from sb3_dcrl.envs.go1 import GO1_ENV_IDS, TrotController
+
 controller = TrotController()
 for env_id in GO1_ENV_IDS:
     env = gym.make(env_id)
@@ -18,3 +25,8 @@ for env_id in GO1_ENV_IDS:
         if terminated or truncated:
             obs, _ = env.reset()
     print(f"{env_id}: {2000 / step_time:.0f} env steps/s")
+
+obs, _ = gym.make("Go1-v0").reset(seed=0)
+runs = timeit.repeat(lambda: controller.predict(obs), number=500, repeat=3)
+print(f"TrotController: {1e3 * min(runs) / 500:.2f} ms per action")
+print(f"load average while measuring: {os.getloadavg()[0]:.1f}")

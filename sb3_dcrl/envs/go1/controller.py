@@ -102,6 +102,11 @@ class TrotController:
     :param step_height: swing foot lift (m)
     :param body_height: trunk height above the feet during stance (m)
     :param attitude_gain: foot height correction per radian of roll / pitch (m/rad)
+    :param stride_gain: stride per commanded stride (> 1 makes up for the feet lagging their targets)
+    :param feedforward_gain: fraction of the weight feed-forward applied to stance legs
+    :param placement_gain: Raibert foot-placement gain (s): landing offset per m/s of hip velocity error
+    :param yaw_gain: extra factor on the yaw-rate part of the stride
+    :param kp: servo stiffness the weight feed-forward assumes (the env's ``kp``)
     :param seed: seed of the noise generator
     """
 
@@ -116,6 +121,7 @@ class TrotController:
         feedforward_gain: float = 1.0,
         placement_gain: float = 0.05,
         yaw_gain: float = 2.0,
+        kp: float = PD_KP,
         seed: int | None = None,
     ) -> None:
         if noise_std < 0:
@@ -129,6 +135,7 @@ class TrotController:
         self.feedforward_gain = float(feedforward_gain)
         self.placement_gain = float(placement_gain)
         self.yaw_gain = float(yaw_gain)
+        self.kp = float(kp)
         self.rng = np.random.default_rng(seed)
 
     def seed(self, seed: int | None) -> None:
@@ -210,7 +217,7 @@ class TrotController:
         force[stance, 2] = ROBOT_MASS * 9.81 / max(int(stance.sum()), 1)
         jacobian = leg_jacobians(joint_targets)
         tau = -np.einsum("lij,li->lj", jacobian, force).reshape(12)
-        joint_targets = joint_targets + self.feedforward_gain * tau / PD_KP
+        joint_targets = joint_targets + self.feedforward_gain * tau / self.kp
         return np.clip((joint_targets - NOMINAL_JOINT_POS) / ACTION_SCALE, -1.0, 1.0).astype(np.float32)
 
     def predict(

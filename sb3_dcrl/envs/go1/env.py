@@ -2,7 +2,7 @@
 
 Timing: the policy acts at 50 Hz (:data:`CONTROL_DT` = 0.02 s); each action is held for 10
 physics steps of 2 ms (500 Hz), during which MuJoCo's position servos apply
-``tau = kp (q_target - q) - kd qdot`` (kp = 35, kd = 0.5, clipped to the Go1 torque limits).
+``tau = kp (q_target - q) - kd qdot`` (kp = 60, kd = 1.5 by default, clipped to the Go1 torque limits).
 The action ``a`` in ``[-1, 1]^12`` sets ``q_target = q_nominal + ACTION_SCALE * a``.
 
 The observation holds what the robot's own sensors and software know, in this order
@@ -25,6 +25,8 @@ from gymnasium import spaces
 from sb3_dcrl.envs.go1.model import (
     JOINT_NAMES,
     NOMINAL_JOINT_POS,
+    PD_KD,
+    PD_KP,
     PHYSICS_DT,
     TERRAIN_GROUP,
     TerrainConfig,
@@ -96,6 +98,8 @@ class Go1Env(gym.Env[np.ndarray, np.ndarray]):
     :param payload_mass: mass of a box fixed on the trunk (kg)
     :param command_ranges: ``((vx_min, vx_max), (vy_min, vy_max), (wz_min, wz_max))`` in m/s and rad/s
     :param reset_noise_scale: half range of the uniform noise on the initial joint angles (rad)
+    :param kp: stiffness of the joint-position servos (N·m/rad)
+    :param kd: damping of the joint-position servos (N·m·s/rad)
     :param render_mode: ``None`` or ``"rgb_array"`` (needs an OpenGL backend: set ``MUJOCO_GL=egl``
         or ``osmesa`` before importing mujoco on a machine without a display)
     :param width: image width of ``render()``
@@ -117,6 +121,8 @@ class Go1Env(gym.Env[np.ndarray, np.ndarray]):
             (-0.3, 0.3),
         ),
         reset_noise_scale: float = 0.05,
+        kp: float = PD_KP,
+        kd: float = PD_KD,
         render_mode: str | None = None,
         width: int = 480,
         height: int = 360,
@@ -130,7 +136,7 @@ class Go1Env(gym.Env[np.ndarray, np.ndarray]):
         if ranges.shape != (3, 2) or np.any(ranges[:, 0] > ranges[:, 1]):
             raise ValueError(f"command_ranges must be three (low, high) pairs with low <= high, got {command_ranges}.")
         self.terrain = TerrainConfig(kind=terrain, slope_deg=slope_deg, rough_height=rough_height)
-        self.model = build_go1_model(self.terrain, foot_friction=foot_friction, payload_mass=payload_mass)
+        self.model = build_go1_model(self.terrain, foot_friction=foot_friction, payload_mass=payload_mass, kp=kp, kd=kd)
         self.data = mujoco.MjData(self.model)
         self.command_ranges = ranges
         self.reset_noise_scale = float(reset_noise_scale)
