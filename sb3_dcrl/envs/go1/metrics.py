@@ -169,6 +169,7 @@ def evaluate_generalisation(
     seed: int = 0,
     deterministic: bool = True,
     constraint_cost: ConstraintCost | None = None,
+    env_kwargs: dict[str, Any] | None = None,
     progress_bar: bool = False,
 ) -> dict[str, dict[str, float]]:
     """:func:`evaluate_locomotion` on each of ``env_ids`` (by default ``Go1-v0`` and its four variants)."""
@@ -180,6 +181,7 @@ def evaluate_generalisation(
             seed=seed,
             deterministic=deterministic,
             constraint_cost=constraint_cost,
+            env_kwargs=env_kwargs,
             progress_bar=progress_bar,
         )
         for env_id in env_ids
