@@ -11,6 +11,7 @@ import textwrap
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 
 import sb3_dcrl  # noqa: F401  (registers the envs)
 from sb3_dcrl.envs import GO1_ENVS
@@ -314,11 +315,10 @@ def test_exported_dcrl_policy_acts_like_predict_on_go1(tmp_path) -> None:
     from sb3_dcrl.export import export_policy, load_exported
 
     data = generate_go1_dataset("Go1-v0", "medium", 300, seed=0, progress_bar=False)
-    model = DCRL_DFG("MlpPolicy", gym.make("Go1-v0"), dataset=data, batch_size=64, policy_kwargs={"net_arch": [32, 32]}, seed=0)
+    small = {"batch_size": 64, "policy_kwargs": {"net_arch": [32, 32]}}
+    model = DCRL_DFG("MlpPolicy", gym.make("Go1-v0"), dataset=data, seed=0, **small)
     model.learn(20)
     exported = load_exported(export_policy(model, tmp_path / "go1_policy.pt"))
-    import torch as th
-
     with th.no_grad():
         actions = exported(th.as_tensor(data.observations)).numpy()
     np.testing.assert_allclose(actions, model.predict(data.observations, deterministic=True)[0], rtol=1e-5, atol=1e-5)
