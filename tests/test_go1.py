@@ -322,3 +322,14 @@ def test_exported_dcrl_policy_acts_like_predict_on_go1(tmp_path) -> None:
     with th.no_grad():
         actions = exported(th.as_tensor(data.observations)).numpy()
     np.testing.assert_allclose(actions, model.predict(data.observations, deterministic=True)[0], rtol=1e-5, atol=1e-5)
+
+
+@needs_go1
+def test_diverged_simulation_ends_as_a_fall() -> None:
+    env = gym.make("Go1-v0")
+    env.reset(seed=0)
+    env.unwrapped.data.qvel[:] = 1e12  # MuJoCo meets a huge velocity and resets the state itself
+    obs, reward, terminated, _, info = env.step(np.zeros(12, dtype=np.float32))
+    assert terminated and info["fallen"] and reward == 0.0
+    assert np.all(np.isfinite(obs)) and all(np.all(np.isfinite(v)) for v in info.values() if isinstance(v, float | np.ndarray))
+    env.close()

@@ -68,6 +68,8 @@ REWARD_WEIGHTS: dict[str, float] = {
     "action_rate": -0.01,
     "torques": -2e-5,
 }
+#: MuJoCo warnings that come with an automatic reset of an unstable simulation.
+_INSTABILITY_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
 #: Width (in (m/s)^2 and (rad/s)^2) of the exponential tracking kernels.
 TRACKING_SIGMA = 0.25
 
@@ -203,8 +205,20 @@ class Go1Env(gym.Env[np.ndarray, np.ndarray]):
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(12), -1.0, 1.0)
         xy_before = self.data.qpos[:2].copy()
         self.data.ctrl[:] = NOMINAL_JOINT_POS + ACTION_SCALE * action
+        unstable_before = self._instability_count()
         mujoco.mj_step(self.model, self.data, nstep=FRAME_SKIP)
+        # MuJoCo resets the state itself when it meets a NaN or a huge value; that must not pass as a step.
+        diverged = self._instability_count() > unstable_before
         self._steps += 1
+        if diverged or not np.all(np.isfinite(self.data.qpos)):
+            # A diverged simulation ends the episode as a fall, with no reward, rather than passing
+            # NaN or a jump back to the initial pose on to the learner.
+            mujoco.mj_resetData(self.model, self.data)
+            mujoco.mj_forward(self.model, self.data)
+            self._last_action = action
+            info = self._metrics(fallen=True)
+            info.update({f"reward_{name}": 0.0 for name in REWARD_WEIGHTS})
+            return self._observation(), 0.0, True, False, info
         moved = self.data.qpos[:2] - xy_before
         rotation = self._rotation()
         heading = np.array([rotation[0, 0], rotation[1, 0]])
@@ -218,10 +232,6 @@ class Go1Env(gym.Env[np.ndarray, np.ndarray]):
         fallen = self._fallen()
         info = self._metrics(fallen=fallen)
         info.update({f"reward_{name}": value for name, value in terms.items()})
-        if not np.all(np.isfinite(self.data.qpos)):
-            # A diverged simulation is reported as a fall rather than passing NaN to the learner.
-            mujoco.mj_resetData(self.model, self.data)
-            fallen = info["fallen"] = True
         return self._observation(), reward, fallen, False, info
 
     def render(self) -> np.ndarray | None:  # type: ignore[override]
@@ -260,6 +270,10 @@ class Go1Env(gym.Env[np.ndarray, np.ndarray]):
     def gait_phase(self) -> float:
         """Phase in ``[0, 1)`` of the gait clock."""
         return (self._phase0 + self._steps * CONTROL_DT * GAIT_FREQUENCY) % 1.0
+
+    def _instability_count(self) -> int:
+        """How often MuJoCo has met a bad position, velocity or acceleration (and reset the state)."""
+        return sum(int(self.data.warning[w].number) for w in _INSTABILITY_WARNINGS)
 
     def _rotation(self) -> np.ndarray:
         return self.data.xmat[self._trunk_id].reshape(3, 3)
