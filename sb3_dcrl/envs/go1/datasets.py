@@ -13,9 +13,9 @@ Kinds (the behaviour that plays the robot's stock controller, with its documente
 Registered names ``go1-<kind>-v0`` resolve to HDF5 files in :func:`~sb3_dcrl.datasets.data_dir`;
 a missing file gives an error with the command that creates it::
 
-    python -m sb3_dcrl.envs.go1.datasets --name go1-expert-v0
+    python -m sb3_dcrl.envs.go1 --name go1-expert-v0
 
-Any size, env or path: ``python -m sb3_dcrl.envs.go1.datasets --env Go1-v0 --kind medium
+Any size, env or path: ``python -m sb3_dcrl.envs.go1 --env Go1-v0 --kind medium
 --transitions 50000 --seed 1 --out medium.hdf5``.
 """
 
@@ -172,7 +172,7 @@ def register_go1_datasets() -> None:
         register_dataset(
             name,
             filename=f"{name}.hdf5",
-            make_command=f"python -m sb3_dcrl.envs.go1.datasets --name {name}",
+            make_command=f"python -m sb3_dcrl.envs.go1 --name {name}",
             description=f"Go1-v0, {kind} data of the scripted trot, {DEFAULT_TRANSITIONS} transitions",
         )
 
@@ -183,7 +183,9 @@ def main(argv: list[str] | None = None) -> None:
     from sb3_dcrl.datasets.loaders import save_hdf5, save_npz
     from sb3_dcrl.datasets.registry import data_dir
 
-    parser = argparse.ArgumentParser(description="Collect a Go1 dataset with the scripted trot controller.")
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_dcrl.envs.go1", description="Collect a Go1 dataset with the scripted trot controller."
+    )
     parser.add_argument("--name", help="a registered name (go1-<kind>-v0): sets --kind and writes to the dataset folder")
     parser.add_argument("--env", default="Go1-v0", help="Go1 env id (default: Go1-v0)")
     parser.add_argument("--kind", choices=DATASET_KINDS)
