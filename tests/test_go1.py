@@ -325,7 +325,8 @@ def test_exported_dcrl_policy_acts_like_predict_on_go1(tmp_path) -> None:
 
 
 @needs_go1
-def test_diverged_simulation_ends_as_a_fall() -> None:
+def test_diverged_simulation_ends_as_a_fall(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working directory
     env = gym.make("Go1-v0")
     env.reset(seed=0)
     env.unwrapped.data.qvel[:] = 1e12  # MuJoCo meets a huge velocity and resets the state itself
