@@ -148,3 +148,13 @@ def test_candidate_bounds_at_off_dataset_states_are_exact() -> None:
     expected, all_dist = brute_force(constraint, data, obs, actions)
     np.testing.assert_allclose(dist, expected, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(all_dist[np.arange(200), nearest], expected, rtol=1e-5, atol=1e-5)
+
+
+def test_default_d_max_exceeds_epsilon_and_a_vacuous_clip_is_refused() -> None:
+    data = trajectory_dataset(n=500, duplicates=10)
+    constraint = DatasetConstraint(data, epsilon=10.0)
+    assert constraint.d_max == pytest.approx(10.0 + 2.0 * np.sqrt(2))
+    far = constraint.cost(data.observations[:5] + 100.0, data.actions[:5])
+    assert np.all(far > 0)  # a large epsilon no longer makes h > 0 impossible
+    with pytest.raises(ValueError, match="must exceed epsilon"):
+        DatasetConstraint(data, epsilon=3.0, d_max=2.0)

@@ -65,8 +65,10 @@ class DatasetConstraint:
     :param epsilon: tolerance of the cost; ``None`` calibrates it as the ``epsilon_percentile``-th
         percentile of the leave-one-out nearest-neighbour distances of dataset keys
     :param epsilon_percentile: percentile used by the calibration (default 90)
-    :param d_max: distances are clipped at ``d_max`` in the value form of the cost; ``None`` uses the
-        diameter of the action box, ``2 * sqrt(action_dim)``, which no pair at a dataset state exceeds
+    :param d_max: distances are clipped at ``d_max`` in the value form of the cost (must exceed epsilon);
+        ``None`` uses ``epsilon + 2 * sqrt(action_dim)``: no pair at a dataset state is farther than the
+        diameter of the action box ``2 * sqrt(action_dim)``, so the clip only bounds costs off the data,
+        and the violation ``h`` can reach that diameter whatever the scale of epsilon
     :param neighbour_window: dataset pairs ``i - w .. i + w`` are used as candidates
         (upper bounds) for a query at dataset state ``i``; 0 uses only the pair itself
     :param calibration_samples: number of dataset keys used for the epsilon calibration
@@ -87,7 +89,7 @@ class DatasetConstraint:
         epsilon_percentile: float = 90.0,
         d_max: float | None = None,
         neighbour_window: int = 2,
-        calibration_samples: int = 20_000,
+        calibration_samples: int = 5_000,
         seed: int | None = 0,
         leafsize: int = 16,
         kdtree_threads: int | None = 1,
@@ -125,9 +127,14 @@ class DatasetConstraint:
         #: dataset keys ``[beta * s_hat, a]``, ``(N, obs_dim + action_dim)``: the one copy of the data
         self.dataset_keys = np.ascontiguousarray(self._keys_scaled(dataset.observations, self.scaled_actions))
         self.tree = KDTree(self.dataset_keys, leafsize=leafsize)
-        self.d_max = float(2.0 * np.sqrt(self.action_dim)) if d_max is None else float(d_max)
         self.epsilon_percentile = float(epsilon_percentile)
         self.epsilon = float(epsilon) if epsilon is not None else self.calibrate_epsilon(calibration_samples, seed)
+        self.d_max = self.epsilon + float(2.0 * np.sqrt(self.action_dim)) if d_max is None else float(d_max)
+        if not self.d_max > self.epsilon:
+            raise ValueError(
+                f"d_max ({self.d_max:.4g}) must exceed epsilon ({self.epsilon:.4g}): otherwise h = min(d, d_max) - epsilon "
+                "is never positive and the constraint never fires. Raise d_max, lower epsilon or beta."
+            )
 
         # Candidate pairs for queries at (or near) dataset states: their trajectory neighbours.
         self.neighbour_window = int(neighbour_window)

@@ -62,7 +62,7 @@ class DCRL_DFG(OfflineAlgorithm):
     :param epsilon: tolerance of the cost ``h``; ``None`` calibrates it (see ``epsilon_percentile``)
     :param epsilon_percentile: percentile of leave-one-out nearest-neighbour distances used as epsilon
     :param cost_kind: ``"value"`` (``h = min(d, d_max) - epsilon``) or ``"binary"`` (``h = 1[d > epsilon]``)
-    :param d_max: clip of the distance in the value cost (``None``: ``2 * sqrt(action_dim)``)
+    :param d_max: clip of the distance in the value cost, > epsilon (``None``: ``epsilon + 2 * sqrt(action_dim)``)
     :param dff_gamma: discount ``gamma_F`` of the DFF's reachability target
     :param dff_lower_bound_coef: weight ``c_lb`` of the DFF lower-bound term at the policy's actions
     :param lambda_init: DFF weight ``lambda`` of the actor loss (its start value under dual ascent)

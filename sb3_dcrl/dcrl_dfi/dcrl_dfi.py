@@ -190,6 +190,11 @@ class DCRL_DFI(DCRL_DFG):
         self.epsilon2_ = float(self.epsilon2) if self.epsilon2 is not None else self.epsilon2_scale * constraint.epsilon
         if not self.epsilon1_ < self.epsilon2_:
             raise ValueError(f"epsilon1 must be < epsilon2, got {self.epsilon1_:.4g} and {self.epsilon2_:.4g}.")
+        if self.d_max is None:
+            # The default clip is relative to the tolerance: make it so for the wide one as well.
+            constraint.d_max = max(constraint.d_max, self.epsilon2_ + 2.0 * float(np.sqrt(constraint.action_dim)))
+        elif not self.d_max > self.epsilon2_:
+            raise ValueError(f"d_max ({self.d_max:.4g}) must exceed epsilon2 ({self.epsilon2_:.4g}).")
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "model_buffer", "_dynamics_arg"]
