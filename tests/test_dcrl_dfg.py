@@ -155,3 +155,9 @@ def test_length_mismatch_is_refused(pendulum_data) -> None:
     arrays["actions"] = arrays["actions"][:-1]
     with pytest.raises(DatasetError, match="Length mismatch: field 'actions'"):
         OfflineDataset(**arrays)
+
+
+def test_the_callers_policy_kwargs_are_not_modified(pendulum_data, pendulum_env) -> None:
+    policy_kwargs = {"net_arch": [32, 32]}
+    DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs=policy_kwargs)
+    assert policy_kwargs == {"net_arch": [32, 32]}

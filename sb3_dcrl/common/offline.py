@@ -96,7 +96,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             gamma=gamma,
             train_freq=1,
             gradient_steps=1,
-            policy_kwargs=policy_kwargs,
+            policy_kwargs=dict(policy_kwargs or {}),  # a copy: the algorithms add their own keys
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
             verbose=verbose,
