@@ -12,7 +12,8 @@
 #   calibrated at the 90th percentile of leave-one-out nearest-neighbour distances); they are not
 #   tuned per task: `--optimize` searches beta, epsilon_percentile, alpha, lambda and the learning rate.
 # - Online-only keys (n_envs > 1, normalize, noise_type, buffer_size, train_freq, ...) are refused.
-# - Go1 entries (Go1-v0 family) will be added by the lead once those envs and datasets exist.
+# - Go1 entries use beta = 0.5: with beta = 2 the 47-dim Go1 states dominate the key and the calibrated
+#   epsilon (10.6) is larger than any action difference (docs/go1.md, docs/constraint.md).
 
 ToyCarTracking-v0:
   dataset: toycar-p50
@@ -58,3 +59,21 @@ Walker2d-v5:
 Ant-v5:
   <<: *locomotion
   dataset: ant-medium-v5
+
+Go1-v0: &go1
+  <<: *locomotion
+  dataset: go1-medium-expert-v0
+  n_timesteps: !!float 3e5
+  beta: 0.5
+
+Go1Rough-v0:
+  <<: *go1
+
+Go1Slope-v0:
+  <<: *go1
+
+Go1LowFriction-v0:
+  <<: *go1
+
+Go1Payload-v0:
+  <<: *go1

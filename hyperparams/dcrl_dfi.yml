@@ -72,3 +72,21 @@ Walker2d-v5:
 Ant-v5:
   <<: *locomotion
   dataset: ant-medium-v5
+
+Go1-v0: &go1
+  <<: *locomotion
+  dataset: go1-medium-expert-v0
+  n_timesteps: !!float 3e5
+  beta: 0.5
+
+Go1Rough-v0:
+  <<: *go1
+
+Go1Slope-v0:
+  <<: *go1
+
+Go1LowFriction-v0:
+  <<: *go1
+
+Go1Payload-v0:
+  <<: *go1
