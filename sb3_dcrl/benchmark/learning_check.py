@@ -7,6 +7,7 @@ and are evaluated on the same seeds. The OOD rate (fraction of policy actions wi
 read from DCRL_DFG's logs during training.
 
     python -m sb3_dcrl.benchmark learning-check --steps 20000 --out runs/learning_check
+    python -m sb3_dcrl.benchmark learning-check --dataset toycar-p50 --env ToyCarTracking-v0 --steps 5000
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 
 from sb3_dcrl.benchmark.bc import BehaviorCloning
+from sb3_dcrl.datasets.loaders import load_dataset
 from sb3_dcrl.datasets.offline import OfflineDataset
 
 
@@ -74,6 +76,8 @@ def pendulum_mixed_dataset(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=20_000, help="gradient steps of each method")
+    parser.add_argument("--dataset", default=None, help="a dataset spec instead of the mixed Pendulum data (e.g. toycar-p50)")
+    parser.add_argument("--env", default="Pendulum-v1", help="env id of --dataset")
     parser.add_argument("--episodes", type=int, default=50, help="dataset episodes (200 steps each)")
     parser.add_argument("--expert-fraction", type=float, default=0.2)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
@@ -89,10 +93,13 @@ def main(args: argparse.Namespace) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
     for seed in args.seeds:
-        data = pendulum_mixed_dataset(args.episodes, args.expert_fraction, seed=seed)
+        if args.dataset is None:
+            data = pendulum_mixed_dataset(args.episodes, args.expert_fraction, seed=seed)
+        else:
+            data = load_dataset(args.dataset)
         returns = data.episode_returns()
         print(f"[seed {seed}] {data}; episode returns mean {returns.mean():.1f}, max {returns.max():.1f}")
-        env = gym.make("Pendulum-v1")
+        env = gym.make(args.env)
         run_dir = args.out / f"dcrl_dfg_seed{seed}"
         start = time.time()
         model = DCRL_DFG("MlpPolicy", env, dataset=data, seed=seed, verbose=0)
@@ -102,7 +109,7 @@ def main(args: argparse.Namespace) -> None:
         start = time.time()
         bc = BehaviorCloning(data, env.action_space, seed=seed).learn(args.steps, progress_bar=True)  # type: ignore[arg-type]
         bc_time = time.time() - start
-        eval_env = gym.make("Pendulum-v1")
+        eval_env = gym.make(args.env)
         eval_env.reset(seed=10_000 + seed)
         dfg_returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, return_episode_rewards=True)
         eval_env.reset(seed=10_000 + seed)
