@@ -119,18 +119,18 @@ def main(args: argparse.Namespace) -> None:
             td3.train(gradient_steps=args.steps, batch_size=256)
             timings["td3"].append(args.steps / (time.perf_counter() - start))
             for name, model in variants.items():
-                model._reset_timers()
+                model.reset_nn_timing()
                 constraint = model.constraint
                 refined0, improved0 = constraint.refined_count, constraint.tree_improved_count
                 start = time.perf_counter()
                 model.learn(args.steps, reset_num_timesteps=False)
                 timings[name].append(args.steps / (time.perf_counter() - start))
-                step_s = model._step_seconds
+                timing = model.nn_timing
                 shares.setdefault(f"{name}_nn_blocking_share", []).append(
-                    (model._nn_wait_seconds + model._nn_candidate_seconds) / step_s
+                    (timing["wait"] + timing["candidates"]) / timing["step"]
                 )
                 shares.setdefault(f"{name}_nn_compute_share", []).append(
-                    (model._nn_seconds + model._nn_candidate_seconds) / step_s
+                    (timing["compute"] + timing["candidates"]) / timing["step"]
                 )
                 shares.setdefault(f"{name}_tree_improved_fraction", []).append(
                     (constraint.tree_improved_count - improved0) / max(1, constraint.refined_count - refined0)

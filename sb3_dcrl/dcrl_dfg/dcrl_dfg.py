@@ -84,6 +84,7 @@ class DCRL_DFG(OfflineAlgorithm):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+    _timing_logged: dict[str, float]
 
     def __init__(
         self,
@@ -150,6 +151,7 @@ class DCRL_DFG(OfflineAlgorithm):
         self.neighbour_window = neighbour_window
         self._executor: ThreadPoolExecutor | None = None
         self._pending: _PreparedBatch | None = None
+        self.reset_nn_timing()
         super().__init__(
             policy,
             env,
@@ -187,7 +189,7 @@ class DCRL_DFG(OfflineAlgorithm):
         self.epsilon_ = constraint.epsilon
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_executor", "_pending"]
+        return [*super()._excluded_save_params(), "_executor", "_pending", "nn_timing", "_timing_logged"]
 
     # ------------------------------------------------------------------------------------------ public API
     def feasibility(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -238,7 +240,7 @@ class DCRL_DFG(OfflineAlgorithm):
         outside = (~inside) & (batch.dones[:, 0] < 0.5)
         outside_query = (batch.next_observations[outside].cpu().numpy(), next_actions[outside].cpu().numpy())
         args = (policy_query, next_query, outside_query, inside.cpu().numpy(), outside.cpu().numpy())
-        self._nn_candidate_seconds += time.perf_counter() - candidates_start
+        self.nn_timing["candidates"] += time.perf_counter() - candidates_start
         if self.prefetch:
             if self._executor is None:
                 self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dcrl-nn")
@@ -262,7 +264,7 @@ class DCRL_DFG(OfflineAlgorithm):
             d_next[inside] = constraint.refine(*next_query)[0]
         if outside.any():
             d_next[outside] = constraint.query_scaled(*outside_query)[0]
-        self._nn_seconds += time.perf_counter() - start
+        self.nn_timing["compute"] += time.perf_counter() - start
         return (
             th.as_tensor(d_policy, device=self.device),
             th.as_tensor(nearest, device=self.device),
@@ -289,12 +291,10 @@ class DCRL_DFG(OfflineAlgorithm):
             self._pending = None
         wait_start = time.perf_counter()
         distances = current.distances.result() if isinstance(current.distances, Future) else current.distances
-        self._nn_wait_seconds += time.perf_counter() - wait_start
+        self.nn_timing["wait"] += time.perf_counter() - wait_start
         return current, *distances
 
     def _train_step(self, batch_size: int) -> None:
-        if not hasattr(self, "_nn_seconds"):
-            self._reset_timers()
         step_start = time.perf_counter()
         prepared, d_policy, nearest, d_next = self._next_batch(batch_size)
         batch = prepared.batch
@@ -333,15 +333,20 @@ class DCRL_DFG(OfflineAlgorithm):
             polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
             polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
 
-        self._step_seconds += time.perf_counter() - step_start
-        self._steps_timed += 1
-        if self._steps_timed % 100 == 0:
-            # Share of the step's wall time spent waiting for, or computing, nearest neighbours:
-            # "blocking" is what the training loop loses (candidates + waiting for the worker),
-            # "compute" is all nearest-neighbour work, partly overlapped with the network update.
-            self._record("time/nn_blocking_share", (self._nn_wait_seconds + self._nn_candidate_seconds) / self._step_seconds)
-            self._record("time/nn_compute_share", (self._nn_seconds + self._nn_candidate_seconds) / self._step_seconds)
-            self._reset_timers()
+        timing = self.nn_timing
+        timing["step"] += time.perf_counter() - step_start
+        timing["steps"] += 1
+        if timing["steps"] % 100 == 0:
+            # Share of the step's wall time spent waiting for, or computing, nearest neighbours over the
+            # last 100 steps: "blocking" is what the training loop loses (candidates + waiting for the
+            # worker), "compute" is all nearest-neighbour work, partly overlapped with the update.
+            last = self._timing_logged
+            step = timing["step"] - last["step"]
+            blocking = timing["wait"] + timing["candidates"] - last["wait"] - last["candidates"]
+            compute = timing["compute"] + timing["candidates"] - last["compute"] - last["candidates"]
+            self._record("time/nn_blocking_share", blocking / step)
+            self._record("time/nn_compute_share", compute / step)
+            self._timing_logged = dict(timing)
 
     def _actor_step(self, batch: DatasetConstraintSamples, constraint: DatasetConstraint, nearest: th.Tensor) -> None:
         n_q = self.critic.n_critics
@@ -372,12 +377,12 @@ class DCRL_DFG(OfflineAlgorithm):
         self._record("train/policy_dff", mean_f)
         self._record("train/lambda", self.lambda_)
 
-    def _reset_timers(self) -> None:
-        self._nn_seconds = 0.0
-        self._nn_wait_seconds = 0.0
-        self._nn_candidate_seconds = 0.0
-        self._step_seconds = 0.0
-        self._steps_timed = 0
+    def reset_nn_timing(self) -> None:
+        """Reset :attr:`nn_timing`: cumulative seconds of the training steps (``step``), of the candidate
+        bounds (``candidates``), of the KD-tree work (``compute``, in the worker when prefetching) and of
+        the loop waiting for it (``wait``), and the number of ``steps``; the throughput benchmark reads it."""
+        self.nn_timing: dict[str, float] = dict.fromkeys(("step", "candidates", "compute", "wait", "steps"), 0.0)
+        self._timing_logged = dict(self.nn_timing)
 
 
 def _check_args(**kw: Any) -> None:

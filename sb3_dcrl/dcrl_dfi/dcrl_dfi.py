@@ -312,8 +312,6 @@ class DCRL_DFI(DCRL_DFG):
             self._last_rollout_update = self._n_updates
         n_model = 0 if self.model_buffer.size() == 0 else round(batch_size * (1.0 - self.real_ratio))
         n_real = batch_size - n_model
-        if not hasattr(self, "_nn_seconds"):
-            self._reset_timers()
         n_q = self.critic.n_critics
 
         parts: list[dict[str, th.Tensor]] = []
