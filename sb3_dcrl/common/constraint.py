@@ -228,20 +228,21 @@ class DatasetConstraint:
 
     # ------------------------------------------------------------------------------------------ training path
     def distance_at_indices(
-        self, state_indices: th.Tensor, scaled_actions: th.Tensor, bound_groups: int = 4
+        self, state_indices: th.Tensor, scaled_actions: th.Tensor, bound_groups: int = 1
     ) -> tuple[th.Tensor, th.Tensor]:
         """Exact distance of ``(s_i, a)`` for dataset states ``s_i`` given by index, with actions in ``[-1, 1]``.
 
         Exactness: the candidates (the pair itself and its neighbours in the dataset's order)
         give an upper bound ``U`` that a dataset key attains, so ``d <= U``. The KD-tree is queried
-        with ``distance_upper_bound >= U`` (queries are grouped by bound, so that each group gets a
-        tight one); it returns the nearest key closer than its bound, if any. Hence ``d = min(tree, U)``.
+        with ``distance_upper_bound >= U`` (queries may be grouped by bound, ``bound_groups``); it
+        returns the nearest key closer than its bound, if any. Hence ``d = min(tree, U)``.
         The two halves are :meth:`candidate_bounds` (torch, on the training device) and
         :meth:`refine` (KD-tree, releases the GIL), so that a caller can run them apart.
 
         :param state_indices: ``(B,)`` dataset indices of the query states
         :param scaled_actions: ``(B, action_dim)`` query actions in ``[-1, 1]`` (any device)
-        :param bound_groups: number of groups of queries that share one upper bound
+        :param bound_groups: number of groups of queries that share one upper bound (1 by default: each
+            pykdtree call has a fixed cost that was measured to outweigh the tighter bounds, see docs)
         :return: ``(distances (B,), nearest dataset indices (B,))`` on the actions' device
         """
         dist, nearest = self.refine(*self.candidate_bounds(state_indices, scaled_actions), bound_groups=bound_groups)
@@ -281,7 +282,7 @@ class DatasetConstraint:
         return query_keys.cpu().numpy(), bound.cpu().numpy(), nearest.cpu().numpy()
 
     def refine(
-        self, query_keys: np.ndarray, bound: np.ndarray, nearest: np.ndarray, bound_groups: int = 4
+        self, query_keys: np.ndarray, bound: np.ndarray, nearest: np.ndarray, bound_groups: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
         """Exact distances from candidate bounds: KD-tree search for keys closer than each bound."""
         dist = bound.astype(np.float32).copy()

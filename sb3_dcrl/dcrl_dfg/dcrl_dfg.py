@@ -258,10 +258,13 @@ class DCRL_DFG(OfflineAlgorithm):
         """Exact ``d(s, pi(s))``, its nearest dataset index, and ``d(s', a')``; timed for the logs."""
         start = time.perf_counter()
         constraint = self.constraint
-        d_policy, nearest = constraint.refine(*policy_query)
+        # One KD-tree call for the policy's and the next states' queries (a call has a fixed cost).
+        n_policy = len(policy_query[1])
+        keys, bounds, candidates = (np.concatenate([p, q]) for p, q in zip(policy_query, next_query))
+        distances, nearest_all = constraint.refine(keys, bounds, candidates)
+        d_policy, nearest = distances[:n_policy], nearest_all[:n_policy]
         d_next = np.zeros(len(inside), dtype=np.float32)
-        if inside.any():
-            d_next[inside] = constraint.refine(*next_query)[0]
+        d_next[inside] = distances[n_policy:]
         if outside.any():
             d_next[outside] = constraint.query_scaled(*outside_query)[0]
         self.nn_timing["compute"] += time.perf_counter() - start
