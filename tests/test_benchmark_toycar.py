@@ -103,7 +103,13 @@ def test_dispatcher_lists_and_rejects(capsys):
 
 def test_zones_end_to_end_tiny(tmp_path):
     summary = bt.run_zones(
-        "toycar-p50", steps=30, q_steps=20, n_pairs=100, eval_episodes=3, output=tmp_path / "z.png", progress_bar=False
+        toy_car.generate_dataset(5000, 0.5, seed=0),
+        steps=30,
+        q_steps=20,
+        n_pairs=100,
+        eval_episodes=3,
+        output=tmp_path / "z.png",
+        progress_bar=False,
     )
     assert (tmp_path / "z.png").stat().st_size > 10_000 and (tmp_path / "z.json").exists()
     for name in ("dff", "raw_distance", "q_ensemble_std"):

@@ -340,18 +340,18 @@ def _zone_agreement(slices: Sequence[dict[str, Any]]) -> dict[str, float]:
     }
 
 
-def _make_model(env: gym.Env, data: OfflineDataset, algo: str, seed: int) -> Any:
+def _make_model(env: gym.Env, data: OfflineDataset, algo: str, seed: int, **kwargs: Any) -> Any:
     from sb3_dcrl import DCRL_DFG
 
     if algo == "dcrl_dfg":
-        return DCRL_DFG("MlpPolicy", env, dataset=data, seed=seed)
+        return DCRL_DFG("MlpPolicy", env, dataset=data, seed=seed, **kwargs)
     if algo == "prdc":
-        return DCRL_DFG("MlpPolicy", env, dataset=data, seed=seed, lambda_init=0.0, nn_action_weight=1.0)
+        return DCRL_DFG("MlpPolicy", env, dataset=data, seed=seed, **{"lambda_init": 0.0, "nn_action_weight": 1.0, **kwargs})
     raise ValueError(f"Unknown algorithm {algo!r}: use 'dcrl_dfg', 'prdc' or 'bc'.")
 
 
 def run_zones(
-    dataset: str = "toycar-p50",
+    dataset: str | OfflineDataset = "toycar-p50",
     steps: int = 20_000,
     seed: int = 0,
     q_steps: int = 5000,
@@ -359,12 +359,26 @@ def run_zones(
     eval_episodes: int = 50,
     output: str | Path = "docs/_static/toycar_zones.png",
     progress_bar: bool = True,
+    model_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The ``toycar-zones`` experiment; returns its summary (also written as JSON beside ``output``)."""
+    """The ``toycar-zones`` experiment; returns its summary (also written as JSON beside ``output``).
+
+    :param dataset: a dataset name, path or :class:`OfflineDataset` of ``ToyCarTracking-v0``
+    :param steps: gradient steps of DCRL-DFG (default hyperparameters)
+    :param seed: seed of the training, the labelled pairs and the Q-ensemble
+    :param q_steps: gradient steps of the Q-ensemble baseline
+    :param n_pairs: ID and OOD pairs (each) for the AUROC, see :func:`labelled_pairs`
+    :param eval_episodes: evaluation episodes of the trained policy
+    :param output: path of the figure
+    :param progress_bar: show progress bars
+    :param model_kwargs: extra arguments of :class:`~sb3_dcrl.DCRL_DFG` (e.g. ``{"lambda_lr": 0.01}``)
+    """
     th.set_num_threads(1)
     data = load_dataset(dataset)
+    dataset = data.metadata.get("name", "the given dataset") if isinstance(dataset, OfflineDataset) else dataset
     env = gym.make(toy_car.ENV_ID)
-    model = _make_model(env, data, "dcrl_dfg", seed)
+    model_kwargs = dict(model_kwargs or {})
+    model = _make_model(env, data, "dcrl_dfg", seed, **model_kwargs)
     start = time.perf_counter()
     model.learn(steps, progress_bar=progress_bar)
     train_seconds = time.perf_counter() - start
@@ -377,7 +391,8 @@ def run_zones(
     visited_d = constraint.distance(evaluation["observations"], evaluation["actions"])
 
     slices = zone_slices(model, data, constraint)
-    plot_zones(slices, output, title=f"DCRL-DFG on {dataset}, {steps} gradient steps, seed {seed}")
+    settings = ", ".join(f"{k}={v}" for k, v in model_kwargs.items())
+    plot_zones(slices, output, title=f"DCRL-DFG ({settings or 'defaults'}) on {dataset}, {steps} gradient steps, seed {seed}")
 
     pairs = labelled_pairs(data, constraint, n_pairs, seed=seed)
     q_score = train_q_ensemble(data, policy, steps=q_steps, seed=seed, progress_bar=progress_bar)
@@ -398,6 +413,8 @@ def run_zones(
         "dataset": dataset,
         "steps": steps,
         "seed": seed,
+        "model_kwargs": model_kwargs,
+        "final_lambda": float(model.lambda_),
         "epsilon": float(constraint.epsilon),
         "beta": float(constraint.beta),
         "train_seconds": train_seconds,
@@ -419,8 +436,11 @@ def run_zones(
 
 def zones_report(summary: dict[str, Any]) -> str:
     """Markdown tables of a :func:`run_zones` summary."""
+    kwargs = summary.get("model_kwargs") or {}
+    settings = ", ".join(f"{k}={v}" for k, v in kwargs.items()) or "default hyperparameters"
     lines = [
-        f"DCRL-DFG on `{summary['dataset']}`, {summary['steps']} gradient steps, seed {summary['seed']}, "
+        f"DCRL-DFG ({settings}; final λ = {summary['final_lambda']:.3g}) on `{summary['dataset']}`, "
+        f"{summary['steps']} gradient steps, seed {summary['seed']}, "
         f"ε = {summary['epsilon']:.3f} (β = {summary['beta']:g}), trained in {summary['train_seconds']:.0f} s.",
         "",
         "| OOD score | AUROC, all pairs | action noise only | state and action noise |",
@@ -454,8 +474,20 @@ def zones_main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", default="docs/_static/toycar_zones.png", help="figure; a .json summary goes beside it")
+    parser.add_argument(
+        "--model-kwargs", type=json.loads, default={}, help='DCRL_DFG arguments as JSON, e.g. {"lambda_lr": 0.01}'
+    )
     args = parser.parse_args(argv)
-    summary = run_zones(args.dataset, args.steps, args.seed, args.q_steps, args.pairs, args.eval_episodes, args.output)
+    summary = run_zones(
+        args.dataset,
+        args.steps,
+        args.seed,
+        args.q_steps,
+        args.pairs,
+        args.eval_episodes,
+        args.output,
+        model_kwargs=args.model_kwargs,
+    )
     print(zones_report(summary))
 
 
