@@ -13,6 +13,9 @@ from collections.abc import Sequence
 EXPERIMENTS: dict[str, str] = {
     "toycar-zones": "sb3_dcrl.benchmark.toycar:zones_main",
     "toycar-composition": "sb3_dcrl.benchmark.toycar:composition_main",
+    "learning-check": "sb3_dcrl.benchmark.learning_check:cli",
+    "throughput": "sb3_dcrl.benchmark.throughput:cli",
+    "dfi": "sb3_dcrl.benchmark.dfi:cli",
 }
 
 
