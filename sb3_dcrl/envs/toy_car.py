@@ -882,10 +882,6 @@ def main(argv: Sequence[str] | None = None) -> None:
             )
 
 
-if __name__ == "__main__":
-    main()
-
-
 def termination(obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
     """Termination rule on observations (for model rollouts): goal reached or off the road."""
     config = ToyCarConfig()
@@ -900,3 +896,7 @@ def _register_termination() -> None:
 
 
 _register_termination()
+
+
+if __name__ == "__main__":
+    main()
