@@ -60,10 +60,10 @@ def test_q_ensemble_disagreement_is_a_finite_spread(small_data):
 
 def test_behavior_cloning_imitates_a_clean_expert():
     data = toy_car.generate_dataset(4000, positive_fraction=1.0, seed=0, noise=0.0)
-    bc = bt.BehaviorCloning(data, seed=0)
-    before = np.mean((bc.predict(data.observations) - data.actions) ** 2)
+    bc = bt.BehaviorCloning(data, toy_car.ToyCarTrackingEnv().action_space, learning_rate=1e-3, seed=0)
+    before = np.mean((bc.predict(data.observations)[0] - data.actions) ** 2)
     bc.learn(200)
-    after = np.mean((bc.predict(data.observations) - data.actions) ** 2)
+    after = np.mean((bc.predict(data.observations)[0] - data.actions) ** 2)
     assert after < 0.3 * before
 
 

@@ -32,6 +32,7 @@ from pykdtree.kdtree import KDTree
 from torch import nn
 from tqdm.auto import tqdm
 
+from sb3_dcrl.benchmark.bc import BehaviorCloning
 from sb3_dcrl.common.constraint import DatasetConstraint
 from sb3_dcrl.common.policies import EnsembleMLP
 from sb3_dcrl.datasets import OfflineDataset, load_dataset
@@ -186,49 +187,6 @@ def train_q_ensemble(
         return values.std(dim=1).numpy()
 
     return score
-
-
-class BehaviorCloning:
-    """Behavior cloning baseline: an MLP (256×256, tanh output) regressing dataset actions (MSE).
-
-    Observations are normalised with the dataset mean and std, as in DCRL.
-
-    :param data: the dataset
-    :param learning_rate: Adam learning rate
-    :param batch_size: minibatch size
-    :param seed: seed of the initialisation and the minibatches
-    """
-
-    def __init__(self, data: OfflineDataset, learning_rate: float = 1e-3, batch_size: int = 256, seed: int = 0) -> None:
-        th.manual_seed(seed)
-        self.generator = th.Generator().manual_seed(seed)
-        self.mean = data.observations.mean(axis=0)
-        self.std = np.maximum(data.observations.std(axis=0), 1e-3)
-        self.obs = self._norm(data.observations)
-        self.actions = th.as_tensor(data.actions)
-        self.batch_size = batch_size
-        self.net = nn.Sequential(
-            nn.Linear(data.obs_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, data.action_dim), nn.Tanh()
-        )
-        self.optimizer = th.optim.Adam(self.net.parameters(), lr=learning_rate)
-
-    def _norm(self, obs: np.ndarray) -> th.Tensor:
-        return th.as_tensor((np.asarray(obs, dtype=np.float32) - self.mean) / self.std, dtype=th.float32)
-
-    def learn(self, total_timesteps: int) -> BehaviorCloning:
-        """``total_timesteps`` gradient steps."""
-        for _ in range(total_timesteps):
-            idx = th.randint(0, len(self.obs), (self.batch_size,), generator=self.generator)
-            loss = (self.net(self.obs[idx]) - self.actions[idx]).pow(2).mean()
-            self.optimizer.zero_grad()
-            loss.backward()
-            self.optimizer.step()
-        return self
-
-    def predict(self, obs: np.ndarray) -> np.ndarray:
-        """Actions for a batch of observations."""
-        with th.no_grad():
-            return self.net(self._norm(np.atleast_2d(obs))).numpy()
 
 
 # ---------------------------------------------------------------------------------------------- zones
@@ -517,8 +475,13 @@ def run_composition_case(
     env = gym.make(toy_car.ENV_ID)
     start = time.perf_counter()
     if algo == "bc":
-        bc = BehaviorCloning(data, seed=seed).learn(steps)
-        policy: PolicyFn = bc.predict
+        action_space = toy_car.ToyCarTrackingEnv().action_space
+        assert isinstance(action_space, gym.spaces.Box)
+        bc = BehaviorCloning(data, action_space, learning_rate=1e-3, seed=seed).learn(steps)
+
+        def policy(obs: np.ndarray) -> np.ndarray:
+            return bc.predict(obs)[0]
+
         assert isinstance(env.action_space, gym.spaces.Box)
         constraint = DatasetConstraint(data, action_space=env.action_space)
     else:
