@@ -28,9 +28,6 @@ ToyCarTracking-v0:
   epsilon_percentile: 90.0
   lambda_init: 1.0
   lambda_lr: 0.0
-  # The 50k-transition toy car dataset makes nearest-neighbour queries cheap; on the shared 2-core
-  # machine the worker thread of prefetch=True cost more than it saved (docs/rl_zoo.md, timings).
-  prefetch: False
   policy_kwargs: "dict(net_arch=[256, 256])"
 
 Hopper-v5: &locomotion

@@ -35,8 +35,6 @@ ToyCarTracking-v0:
   rollout_horizon: 3
   real_ratio: 0.5
   dynamics_fit_kwargs: {max_epochs: 30}
-  # See dcrl_dfg.yml: on the small toy car dataset the prefetch worker cost more than it saved.
-  prefetch: False
   policy_kwargs: "dict(net_arch=[256, 256])"
 
 Hopper-v5: &locomotion

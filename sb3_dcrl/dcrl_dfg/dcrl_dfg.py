@@ -72,8 +72,9 @@ class DCRL_DFG(OfflineAlgorithm):
     :param normalize_states: normalise observations with the dataset statistics (policy and keys)
     :param prefetch: compute the next batch's exact distances in a worker thread while the networks
         update (the actions used are those of the networks before the update, and the costs are
-        exact for those actions); off by default: on the 2-core project machine it gave no gain on
-        ``hopper-medium-v5`` and was 3-4x slower on the toy car task (docs/benchmarks.md)
+        exact for those actions). On by default: on the idle 2-core project machine it made training
+        1.76x faster on ``hopper-medium-v5`` and 1.17x on the toy car task; on a machine whose cores are
+        busy with other work it can be slower (docs/benchmarks.md), then pass ``False``
     :param neighbour_window: trajectory neighbours used as candidate bounds of the exact search
     :param stats_window_size: SB3 logging window
     :param tensorboard_log: tensorboard log folder
@@ -112,7 +113,7 @@ class DCRL_DFG(OfflineAlgorithm):
         lambda_max: float = 100.0,
         nn_action_weight: float = 0.0,
         normalize_states: bool = True,
-        prefetch: bool = False,
+        prefetch: bool = True,
         neighbour_window: int = 2,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
