@@ -224,13 +224,18 @@ class DCRL_DFG(OfflineAlgorithm):
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     # ------------------------------------------------------------------------------------------ training
+    def _policy_and_target_actions(self, obs: th.Tensor, next_obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """``pi(s)`` and the TD3 target action ``clip(pi_target(s') + clip(noise, -c, c), -1, 1)``, without gradients."""
+        with th.no_grad():
+            policy_actions = self.actor(obs)
+            target_actions = self.actor_target(next_obs)
+            noise = th.randn_like(target_actions).mul_(self.target_policy_noise)
+            noise = noise.clamp_(-self.target_noise_clip, self.target_noise_clip)
+            return policy_actions, (target_actions + noise).clamp_(-1.0, 1.0)
+
     def _prepare(self, batch: DatasetConstraintSamples) -> _PreparedBatch:
         """Policy and target actions of a batch, and its exact distance queries (in a worker if prefetching)."""
-        with th.no_grad():
-            policy_actions = self.actor(batch.observations)
-            noise = th.randn_like(batch.actions).mul_(self.target_policy_noise)
-            noise = noise.clamp_(-self.target_noise_clip, self.target_noise_clip)
-            next_actions = (self.actor_target(batch.next_observations) + noise).clamp_(-1.0, 1.0)
+        policy_actions, next_actions = self._policy_and_target_actions(batch.observations, batch.next_observations)
         candidates_start = time.perf_counter()
         constraint = self.constraint
         # Candidate bounds on the training device now; the KD-tree refinement (GIL released) later.

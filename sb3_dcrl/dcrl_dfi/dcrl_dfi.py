@@ -382,11 +382,7 @@ class DCRL_DFI(DCRL_DFG):
         constraint = self.constraint
         model, extras = self.model_buffer.sample_with_extras(n_model)
         origin = extras["origin"][:, 0].long()
-        with th.no_grad():
-            policy_actions = self.actor(model.observations)
-            noise = th.randn_like(model.actions).mul_(self.target_policy_noise)
-            noise = noise.clamp_(-self.target_noise_clip, self.target_noise_clip)
-            next_actions = (self.actor_target(model.next_observations) + noise).clamp_(-1.0, 1.0)
+        policy_actions, next_actions = self._policy_and_target_actions(model.observations, model.next_observations)
         d_policy = constraint.refine(*constraint.candidate_bounds(origin, policy_actions, obs=model.observations))[0]
         next_origin = (origin + 1).clamp_(max=len(constraint) - 1)
         d_next = constraint.refine(*constraint.candidate_bounds(next_origin, next_actions, obs=model.next_observations))[0]
