@@ -35,6 +35,16 @@ def make_model(algo: str, env: gym.Env, data: Any, seed: int, dfi_kwargs: dict[s
     return DCRL_DFI("MlpPolicy", env, dataset=data, seed=seed, **dfi_kwargs)
 
 
+def train(
+    algo: str, env_id: str, data: Any, seed: int, dfi_kwargs: dict[str, Any], args: argparse.Namespace
+) -> tuple[Any, float]:
+    """A trained model of ``algo`` and its training wall time (seconds)."""
+    start = time.time()
+    model = make_model(algo, gym.make(env_id), data, seed, dfi_kwargs)
+    model.learn(args.steps, progress_bar=args.progress)
+    return model, time.time() - start
+
+
 def _batch_policy(model: Any) -> Any:
     def policy(obs: np.ndarray) -> np.ndarray:
         return model.predict(obs, deterministic=True)[0]
@@ -56,11 +66,7 @@ def run_toycar(args: argparse.Namespace, dfi_kwargs: dict[str, Any]) -> list[dic
     for seed in args.seeds:
         all_slices = []
         for algo in ALGORITHMS:
-            env = gym.make(toy_car.ENV_ID)
-            start = time.time()
-            model = make_model(algo, env, data, seed, dfi_kwargs)
-            model.learn(args.steps, progress_bar=args.progress)
-            seconds = time.time() - start
+            model, seconds = train(algo, toy_car.ENV_ID, data, seed, dfi_kwargs, args)
             result = toy_car.evaluate_policy(_batch_policy(model), args.eval_episodes, seed)
             slices = zone_slices(model, data, model.constraint)
             zone = float(np.mean([np.mean(sl["C"] <= 0) for sl in slices]))
@@ -96,11 +102,7 @@ def run_locomotion(args: argparse.Namespace, dfi_kwargs: dict[str, Any]) -> list
     records = []
     for seed in args.seeds:
         for algo in ALGORITHMS:
-            env = gym.make(args.locomotion_env)
-            start = time.time()
-            model = make_model(algo, env, data, seed, dfi_kwargs)
-            model.learn(args.steps, progress_bar=args.progress)
-            seconds = time.time() - start
+            model, seconds = train(algo, args.locomotion_env, data, seed, dfi_kwargs, args)
             eval_env = gym.make(args.locomotion_env)
             eval_env.reset(seed=10_000 + seed)
             returns, _ = evaluate_policy(

@@ -16,6 +16,7 @@ import argparse
 import csv
 import json
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import gymnasium as gym
@@ -38,26 +39,18 @@ def swing_up_action(obs: np.ndarray) -> float:
     return float(np.clip((15.0 - energy) * np.sign(velocity), -2.0, 2.0))
 
 
-def pendulum_mixed_dataset(
-    n_episodes: int = 50, expert_fraction: float = 0.2, noise: float = 0.3, seed: int = 0
+def rollout_dataset(
+    env: gym.Env, action_fn: Callable[[int, np.ndarray], float | np.ndarray], episode_seeds: Sequence[int], metadata: dict
 ) -> OfflineDataset:
-    """``expert_fraction`` of the episodes from the noisy swing-up controller, the rest uniformly random."""
-    env = gym.make("Pendulum-v1")
-    rng = np.random.default_rng(seed)
+    """Run one episode per reset seed with ``action_fn(episode, obs)`` and store its transitions."""
     rows: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "next", "term", "trunc")}
-    n_expert = round(n_episodes * expert_fraction)
-    for episode in range(n_episodes):
-        obs, _ = env.reset(seed=seed * 10_000 + episode)
-        expert = episode < n_expert
+    for episode, episode_seed in enumerate(episode_seeds):
+        obs, _ = env.reset(seed=int(episode_seed))
         done = False
         while not done:
-            if expert:
-                action = np.clip(swing_up_action(obs) + rng.normal(0.0, noise), -2.0, 2.0)
-            else:
-                action = rng.uniform(-2.0, 2.0)
-            action_arr = np.array([action], dtype=np.float32)
-            next_obs, reward, terminated, truncated, _ = env.step(action_arr)
-            for key, value in zip(rows, (obs, action_arr, reward, next_obs, terminated, truncated)):
+            action = np.asarray(action_fn(episode, obs), dtype=np.float32).reshape(env.action_space.shape)
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            for key, value in zip(rows, (obs, action, reward, next_obs, terminated, truncated)):
                 rows[key].append(value)
             obs, done = next_obs, terminated or truncated
     return OfflineDataset(
@@ -67,11 +60,25 @@ def pendulum_mixed_dataset(
         np.array(rows["next"]),
         np.array(rows["term"]),
         np.array(rows["trunc"]),
-        metadata={
-            "env_id": "Pendulum-v1",
-            "source": f"{n_expert} swing-up episodes (noise {noise}) + {n_episodes - n_expert} uniform random",
-        },
+        metadata=metadata,
     )
+
+
+def pendulum_mixed_dataset(
+    n_episodes: int = 50, expert_fraction: float = 0.2, noise: float = 0.3, seed: int = 0
+) -> OfflineDataset:
+    """``expert_fraction`` of the episodes from the noisy swing-up controller, the rest uniformly random."""
+    rng = np.random.default_rng(seed)
+    n_expert = round(n_episodes * expert_fraction)
+
+    def action_fn(episode: int, obs: np.ndarray) -> float:
+        if episode < n_expert:
+            return float(np.clip(swing_up_action(obs) + rng.normal(0.0, noise), -2.0, 2.0))
+        return float(rng.uniform(-2.0, 2.0))
+
+    source = f"{n_expert} swing-up episodes (noise {noise}) + {n_episodes - n_expert} uniform random"
+    seeds = [seed * 10_000 + episode for episode in range(n_episodes)]
+    return rollout_dataset(gym.make("Pendulum-v1"), action_fn, seeds, {"env_id": "Pendulum-v1", "source": source})
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
