@@ -80,11 +80,12 @@ def test_cost_signs_and_forms(kind: str) -> None:
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.05, 0.5, 2.0])
-@pytest.mark.parametrize("window", [0, 2])
-def test_distance_at_indices_is_exact(noise: float, window: int) -> None:
-    """The bound-pruned training path equals brute force, for actions near and far from the data."""
+@pytest.mark.parametrize(("neighbours", "window"), [(0, 0), (0, 2), (1, 0), (8, 0), (64, 0)])
+def test_distance_at_indices_is_exact(noise: float, neighbours: int, window: int) -> None:
+    """The bound-pruned training path equals brute force, for actions near and far from the data,
+    with trajectory windows and with candidate lists of several sizes."""
     data = trajectory_dataset(duplicates=300)
-    constraint = DatasetConstraint(data, beta=2.0, neighbour_window=window)
+    constraint = DatasetConstraint(data, beta=2.0, candidate_neighbours=neighbours, neighbour_window=window)
     rng = np.random.default_rng(3)
     idx = rng.integers(0, len(data), 256)
     actions = np.clip(data.actions[idx] + rng.normal(0, noise, (256, 2)), -1, 1).astype(np.float32)
@@ -134,10 +135,45 @@ def test_bad_input_is_refused() -> None:
         constraint.cost(np.zeros((1, 5)), np.zeros((1, 2)), kind="hinge")  # type: ignore[arg-type]
 
 
-def test_candidate_bounds_at_off_dataset_states_are_exact() -> None:
-    """Model states near a dataset state: candidates around it bound the search, the result is exact."""
+def test_candidate_lists_are_the_nearest_states_and_certify_near_data_queries() -> None:
+    """The lists hold the K nearest dataset states by state (brute force); dataset pairs are certified."""
+    data = trajectory_dataset(n=1500, duplicates=1)
+    constraint = DatasetConstraint(data, candidate_neighbours=16)
+    assert constraint.neighbour_index is not None and constraint.neighbour_radius is not None
+    states = constraint.dataset_keys[:, : data.obs_dim].astype(np.float64)
+    state_dist = np.sqrt(((states[:, None, :] - states[None, :, :]) ** 2).sum(-1))
+    kth = np.sort(state_dist, axis=1)[:, 15]
+    np.testing.assert_allclose(constraint.neighbour_radius, kth, rtol=1e-5, atol=1e-6)
+    listed = np.take_along_axis(state_dist, constraint.neighbour_index.astype(np.int64), axis=1)
+    assert np.all(listed <= kth[:, None] * (1 + 1e-5) + 1e-6)
+    # A dataset pair is its own candidate at distance 0: always certified, no tree search.
+    query = constraint.candidate_bounds(th.arange(100), th.as_tensor(constraint.scaled_actions[:100]))
+    assert np.all(query.certified) and np.all(query.bound == 0.0)
+    before = constraint.tree_improved_count
+    constraint.refine(*query)
+    assert constraint.certified_count == 100 and constraint.tree_improved_count == before
+    with pytest.raises(ValueError, match="candidate_neighbours"):
+        DatasetConstraint(data, candidate_neighbours=-1)
+
+
+def test_candidate_lists_longer_than_the_dataset_certify_every_query() -> None:
+    data = trajectory_dataset(n=200, duplicates=10)
+    constraint = DatasetConstraint(data, candidate_neighbours=500)
+    assert constraint.candidate_neighbours == 200
+    rng = np.random.default_rng(5)
+    idx = rng.integers(0, 200, 64)
+    actions = rng.uniform(-1, 1, (64, 2)).astype(np.float32)
+    query = constraint.candidate_bounds(th.as_tensor(idx), th.as_tensor(actions))
+    assert np.all(query.certified)
+    np.testing.assert_allclose(query.bound, brute_force(constraint, data, data.observations[idx], actions)[0], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("neighbours", [0, 4, 32])
+def test_candidate_bounds_at_off_dataset_states_are_exact(neighbours: int) -> None:
+    """Model states near a dataset state: candidates around it bound the search, the certificate
+    shrinks by the state offset (triangle inequality), and the result is exact."""
     data = trajectory_dataset()
-    constraint = DatasetConstraint(data)
+    constraint = DatasetConstraint(data, candidate_neighbours=neighbours)
     rng = np.random.default_rng(4)
     idx = rng.integers(0, len(data), 200)
     obs = (data.observations[idx] + rng.normal(0, 0.05, (200, data.obs_dim))).astype(np.float32)

@@ -60,6 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to measure")
     parser.add_argument("--no-prefetch", action="store_true", help="also measure DCRL_DFG with prefetch=False")
+    parser.add_argument(
+        "--no-lists", action="store_true", help="also measure DCRL_DFG without candidate lists (candidate_neighbours=0)"
+    )
+    parser.add_argument("--model-kwargs", type=json.loads, default={}, help="JSON dict of extra DCRL_DFG arguments")
     parser.add_argument("--out", type=Path, default=Path("runs/throughput.json"))
 
 
@@ -74,12 +78,14 @@ def main(args: argparse.Namespace) -> None:
     print(f"{data}: raw arrays {raw_mib:.0f} MiB")
 
     setup_start = time.perf_counter()
-    kwargs = {"batch_size": 256, "policy_kwargs": {"net_arch": [256, 256]}, "seed": 0}
+    kwargs = {"batch_size": 256, "policy_kwargs": {"net_arch": [256, 256]}, "seed": 0, **args.model_kwargs}
     variants = {"prefetch": DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **kwargs)}  # type: ignore[arg-type]
     setup_seconds = time.perf_counter() - setup_start
     rss_dcrl = rss_mib()
     if args.no_prefetch:
         variants["inline"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=False, **kwargs)  # type: ignore[arg-type]
+    if args.no_lists:
+        variants["no_lists"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **{**kwargs, "candidate_neighbours": 0})  # type: ignore[arg-type]
     for model in variants.values():
         model.set_logger(configure(None, []))
 
@@ -101,6 +107,8 @@ def main(args: argparse.Namespace) -> None:
         "key_dim": data.obs_dim + data.action_dim,
         "raw_dataset_mib": raw_mib,
         "dcrl_setup_seconds": setup_seconds,
+        "candidate_lists_seconds": variants["prefetch"].constraint.setup_seconds,
+        "model_kwargs": args.model_kwargs,
         "rss_mib": {
             "start": rss_start,
             "after_dataset": rss_data,
@@ -122,6 +130,7 @@ def main(args: argparse.Namespace) -> None:
                 model.reset_nn_timing()
                 constraint = model.constraint
                 refined0, improved0 = constraint.refined_count, constraint.tree_improved_count
+                certified0 = constraint.certified_count
                 start = time.perf_counter()
                 model.learn(args.steps, reset_num_timesteps=False)
                 timings[name].append(args.steps / (time.perf_counter() - start))
@@ -132,8 +141,13 @@ def main(args: argparse.Namespace) -> None:
                 shares.setdefault(f"{name}_nn_compute_share", []).append(
                     (timing["compute"] + timing["candidates"]) / timing["step"]
                 )
+                queries = max(1, constraint.refined_count - refined0)
                 shares.setdefault(f"{name}_tree_improved_fraction", []).append(
-                    (constraint.tree_improved_count - improved0) / max(1, constraint.refined_count - refined0)
+                    (constraint.tree_improved_count - improved0) / queries
+                )
+                # Fallback: queries that the candidate lists did not certify and went to the KD-tree.
+                shares.setdefault(f"{name}_fallback_fraction", []).append(
+                    1.0 - (constraint.certified_count - certified0) / queries
                 )
         run = {key: float(np.mean(v)) for key, v in shares.items()}
         for name, values in timings.items():

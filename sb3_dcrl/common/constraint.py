@@ -7,15 +7,20 @@ point-to-set distance ``d(s, a) = min_i ||k(s, a) - k_i||_2`` over the dataset k
 or ``h = 1[d > epsilon]`` (binary form): ``h > 0`` is a violation (out of distribution).
 
 The training step queries pairs whose state is a dataset state ``s_i`` (the batch states and,
-inside an episode, the next states). For those the dataset's own pair ``(s_i, a_i)`` gives a free
-upper bound, ``d(s_i, a) <= ||a - a_i||`` (the state parts cancel); its trajectory neighbours give
-more candidates. The KD-tree then only has to look for keys closer than that bound, which prunes
-most of the search; the result is exact (see :meth:`DatasetConstraint.distance_at_indices`).
+inside an episode, the next states). Once, at construction, each dataset state gets the list of its
+``K`` nearest dataset states (by the state part of the key) and the state distance ``r_i`` of the
+``K``-th. For a query ``(s_i, a)`` the keys of that list give an upper bound ``U`` that one of them
+attains; every key outside the list is at least ``r_i`` away (its state part alone is), so when
+``U <= r_i`` the bound **is** the exact distance (a certificate). Only the queries without one go to
+the KD-tree, searching for keys closer than ``U``. The result is exact either way (see
+:meth:`DatasetConstraint.distance_at_indices`).
 """
 
 from __future__ import annotations
 
-from typing import Literal
+import os
+import time
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch as th
@@ -50,6 +55,23 @@ def set_kdtree_threads(n_threads: int) -> bool:
     return found
 
 
+#: dataset keys, mean, std, candidate lists and radii as tensors on one device
+_DeviceTensors = tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None, th.Tensor | None]
+
+
+class CandidateQuery(NamedTuple):
+    """Queries with their candidate upper bounds (numpy arrays), see :meth:`DatasetConstraint.candidate_bounds`."""
+
+    #: query keys ``[beta * s_hat, a]``, ``(B, key_dim)``
+    keys: np.ndarray
+    #: upper bound ``U >= d`` attained by a dataset key, ``(B,)``
+    bound: np.ndarray
+    #: dataset index of the key attaining ``U``, ``(B,)``
+    nearest: np.ndarray
+    #: ``U`` is the exact distance (no key outside the candidates can be closer), ``(B,)`` bool
+    certified: np.ndarray
+
+
 class DatasetConstraint:
     """Exact nearest-neighbour distance of ``(beta * s_hat, a)`` pairs to a dataset, and the cost ``h``.
 
@@ -69,8 +91,12 @@ class DatasetConstraint:
         ``None`` uses ``epsilon + 2 * sqrt(action_dim)``: no pair at a dataset state is farther than the
         diameter of the action box ``2 * sqrt(action_dim)``, so the clip only bounds costs off the data,
         and the violation ``h`` can reach that diameter whatever the scale of epsilon
-    :param neighbour_window: dataset pairs ``i - w .. i + w`` are used as candidates
-        (upper bounds) for a query at dataset state ``i``; 0 uses only the pair itself
+    :param candidate_neighbours: ``K``, the number of nearest dataset states (by state) kept per
+        dataset state as candidates of its queries; they certify most queries near the data as exact
+        without a KD-tree search (``K * 4`` bytes per dataset pair, built once at construction).
+        0 falls back to the trajectory window ``neighbour_window``, which certifies nothing
+    :param neighbour_window: with ``candidate_neighbours=0``, dataset pairs ``i - w .. i + w`` are the
+        candidates (upper bounds) of a query at dataset state ``i``
     :param calibration_samples: number of dataset keys used for the epsilon calibration
     :param seed: seed of the calibration's subsample
     :param leafsize: leaf size of the KD-tree
@@ -88,6 +114,7 @@ class DatasetConstraint:
         epsilon: float | None = None,
         epsilon_percentile: float = 90.0,
         d_max: float | None = None,
+        candidate_neighbours: int = 32,
         neighbour_window: int = 2,
         calibration_samples: int = 5_000,
         seed: int | None = 0,
@@ -102,6 +129,8 @@ class DatasetConstraint:
             raise ValueError(f"epsilon must be finite, got {epsilon}.")
         if neighbour_window < 0:
             raise ValueError(f"neighbour_window must be >= 0, got {neighbour_window}.")
+        if candidate_neighbours < 0:
+            raise ValueError(f"candidate_neighbours must be >= 0, got {candidate_neighbours}.")
         if kdtree_threads is not None:
             set_kdtree_threads(kdtree_threads)
         self.beta = float(beta)
@@ -136,12 +165,50 @@ class DatasetConstraint:
                 "is never positive and the constraint never fires. Raise d_max, lower epsilon or beta."
             )
 
-        # Candidate pairs for queries at (or near) dataset states: their trajectory neighbours.
+        # Candidate pairs for queries at (or near) dataset states.
         self.neighbour_window = int(neighbour_window)
-        self._torch_cache: dict[th.device, tuple[th.Tensor, th.Tensor, th.Tensor]] = {}
-        #: counters of :meth:`refine`: queries, and those whose nearest key was not a candidate
+        self.candidate_neighbours = min(int(candidate_neighbours), len(self.dataset_keys))
+        #: ``(N, K)`` the ``K`` nearest dataset states of each dataset state (itself included), or ``None``
+        self.neighbour_index: np.ndarray | None = None
+        #: ``(N,)`` state distance (key units) of the ``K``-th of them: no other key's state part is closer
+        self.neighbour_radius: np.ndarray | None = None
+        #: seconds spent building the candidate lists
+        self.setup_seconds = 0.0
+        if self.candidate_neighbours > 0:
+            # One large query: all cores help (pykdtree's OpenMP), then back to the query setting.
+            if kdtree_threads is not None:
+                set_kdtree_threads(os.cpu_count() or 1)
+            self._build_neighbour_lists(leafsize)
+            if kdtree_threads is not None:
+                set_kdtree_threads(kdtree_threads)
+        self._torch_cache: dict[th.device, _DeviceTensors] = {}
+        #: counters of :meth:`refine`: queries, those certified by their candidates, and those whose
+        #: nearest key was not a candidate (found by the KD-tree)
         self.refined_count = 0
+        self.certified_count = 0
         self.tree_improved_count = 0
+
+    def _build_neighbour_lists(self, leafsize: int, chunk: int = 65_536) -> None:
+        """The ``K`` nearest dataset states of every dataset state, by a KD-tree over the state parts."""
+        start = time.perf_counter()
+        n, k = len(self.dataset_keys), self.candidate_neighbours
+        states = np.ascontiguousarray(self.dataset_keys[:, : self.obs_dim])
+        state_tree = KDTree(states, leafsize=leafsize)
+        index = np.empty((n, k), dtype=np.int32)
+        radius = np.empty(n, dtype=np.float32)
+        chunks = range(0, n, chunk)
+        if n > 4 * chunk:  # a few seconds per chunk on 1M pairs: show progress
+            from tqdm.auto import tqdm
+
+            chunks = tqdm(chunks, desc=f"candidate lists (K={k})", unit="chunk", leave=False)
+        for lo in chunks:
+            dist, idx = state_tree.query(states[lo : lo + chunk], k=k)
+            dist, idx = dist.reshape(-1, k), idx.reshape(-1, k)
+            index[lo : lo + chunk] = idx
+            # With K = N no key lies outside the list: every bound is certified.
+            radius[lo : lo + chunk] = np.inf if k == n else dist[:, -1]
+        self.neighbour_index, self.neighbour_radius = index, radius
+        self.setup_seconds = time.perf_counter() - start
 
     # ------------------------------------------------------------------------------------------ keys
     def __len__(self) -> int:
@@ -232,17 +299,17 @@ class DatasetConstraint:
     ) -> tuple[th.Tensor, th.Tensor]:
         """Exact distance of ``(s_i, a)`` for dataset states ``s_i`` given by index, with actions in ``[-1, 1]``.
 
-        Exactness: the candidates (the pair itself and its neighbours in the dataset's order)
-        give an upper bound ``U`` that a dataset key attains, so ``d <= U``. The KD-tree is queried
-        with ``distance_upper_bound >= U`` (queries may be grouped by bound, ``bound_groups``); it
+        Exactness: the candidates give an upper bound ``U`` that a dataset key attains, so ``d <= U``.
+        A query is *certified* when no key outside its candidates can be closer than ``U`` (see
+        :meth:`candidate_bounds`); then ``d = U``. The others go to the KD-tree with
+        ``distance_upper_bound >= U`` (queries may be grouped by bound, ``bound_groups``), which
         returns the nearest key closer than its bound, if any. Hence ``d = min(tree, U)``.
         The two halves are :meth:`candidate_bounds` (torch, on the training device) and
         :meth:`refine` (KD-tree, releases the GIL), so that a caller can run them apart.
 
         :param state_indices: ``(B,)`` dataset indices of the query states
         :param scaled_actions: ``(B, action_dim)`` query actions in ``[-1, 1]`` (any device)
-        :param bound_groups: number of groups of queries that share one upper bound (1 by default: each
-            pykdtree call has a fixed cost that was measured to outweigh the tighter bounds, see docs)
+        :param bound_groups: number of groups of uncertified queries that share one upper bound
         :return: ``(distances (B,), nearest dataset indices (B,))`` on the actions' device
         """
         dist, nearest = self.refine(*self.candidate_bounds(state_indices, scaled_actions), bound_groups=bound_groups)
@@ -251,43 +318,65 @@ class DatasetConstraint:
 
     def candidate_bounds(
         self, state_indices: th.Tensor, scaled_actions: th.Tensor, obs: th.Tensor | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Query keys, the candidate upper bound ``U`` and the candidate attaining it (numpy arrays).
+    ) -> CandidateQuery:
+        """Query keys, the candidate upper bound ``U``, the candidate attaining it and its certificate.
 
-        Candidates are the dataset keys ``i - w .. i + w`` around each ``state_indices[i]``. Any dataset
-        key bounds the distance from above, so the bound is valid for any query; it is tight when the
-        query is near those keys (a dataset state and its trajectory neighbours, or a model state
-        predicted from them).
+        Candidates of a query centred at dataset index ``i`` are the ``K`` nearest dataset states of
+        ``s_i`` (``candidate_neighbours``), or the trajectory window ``i - w .. i + w`` when ``K = 0``.
+        Any dataset key bounds the distance from above, so ``U`` is valid for any query. It is
+        certified exact when ``U <= r_i - delta``: every key outside the list has a state part at
+        least ``r_i`` (the state distance of the ``K``-th neighbour) from ``s_i``, hence at least
+        ``r_i - delta`` from the query's state part, ``delta`` being the query state's distance to
+        ``s_i`` (0 at a dataset state; triangle inequality).
 
         :param state_indices: ``(B,)`` dataset indices: the query states (when ``obs`` is ``None``)
-            and the centres of the candidate windows
+            and the centres of the candidate lists
         :param scaled_actions: ``(B, action_dim)`` query actions in ``[-1, 1]``
         :param obs: ``(B, obs_dim)`` query states in the environment's units, when they are not the
             dataset states ``state_indices`` (e.g. model states)
         """
         device = scaled_actions.device
-        keys_t, mean_t, std_t = self._torch_tensors(device)
+        keys_t, mean_t, std_t, index_t, radius_t = self._torch_tensors(device)
         idx = state_indices.to(device=device, dtype=th.long)
         with th.no_grad():
-            offsets = th.arange(-self.neighbour_window, self.neighbour_window + 1, device=device)
-            cand = (idx[:, None] + offsets[None, :]).clamp_(0, len(self) - 1)
+            if index_t is None:
+                offsets = th.arange(-self.neighbour_window, self.neighbour_window + 1, device=device)
+                cand = (idx[:, None] + offsets[None, :]).clamp_(0, len(self) - 1)
+            else:
+                cand = index_t[idx].long()
+            centre_state = keys_t[idx, : self.obs_dim]
             if obs is None:
-                state_part = keys_t[idx, : self.obs_dim]
+                state_part = centre_state
             else:
                 state_part = self.beta * (obs.detach().float().to(device) - mean_t) / std_t
             query_keys = th.cat([state_part, scaled_actions.detach().float()], dim=1)
             cand_dist = th.linalg.vector_norm(keys_t[cand] - query_keys[:, None, :], dim=2)
             bound, best = cand_dist.min(dim=1)
             nearest = cand.gather(1, best[:, None])[:, 0]
-        return query_keys.cpu().numpy(), bound.cpu().numpy(), nearest.cpu().numpy()
+            if radius_t is None:
+                certified = th.zeros_like(bound, dtype=th.bool)
+            else:
+                reach = radius_t[idx]
+                if obs is not None:
+                    reach = reach - th.linalg.vector_norm(state_part - centre_state, dim=1)
+                # The margin covers float32 rounding between the two computations of a distance.
+                certified = bound <= reach * (1.0 - 1e-5) - 1e-6
+        return CandidateQuery(query_keys.cpu().numpy(), bound.cpu().numpy(), nearest.cpu().numpy(), certified.cpu().numpy())
 
     def refine(
-        self, query_keys: np.ndarray, bound: np.ndarray, nearest: np.ndarray, bound_groups: int = 1
+        self,
+        query_keys: np.ndarray,
+        bound: np.ndarray,
+        nearest: np.ndarray,
+        certified: np.ndarray | None = None,
+        bound_groups: int = 1,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Exact distances from candidate bounds: KD-tree search for keys closer than each bound."""
+        """Exact distances from candidate bounds: KD-tree search, for the uncertified queries only,
+        of keys closer than each bound. Returns ``(distances, nearest dataset indices)``."""
         dist = bound.astype(np.float32).copy()
         nearest = nearest.astype(np.int64).copy()
-        order = np.argsort(bound)
+        todo = np.arange(len(bound)) if certified is None else np.flatnonzero(~np.asarray(certified, dtype=bool))
+        order = todo[np.argsort(bound[todo])]
         for group in np.array_split(order, max(1, min(bound_groups, len(order)))):
             if len(group) == 0:
                 continue
@@ -301,15 +390,19 @@ class DatasetConstraint:
             nearest[group[found]] = i[found]
             self.tree_improved_count += int(found.sum())
         self.refined_count += len(bound)
+        self.certified_count += len(bound) - len(todo)
         return dist, nearest
 
-    def _torch_tensors(self, device: th.device) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    def _torch_tensors(self, device: th.device) -> _DeviceTensors:
         if device not in self._torch_cache:
-            # On the CPU the keys share memory with the numpy array (no copy).
+            # On the CPU the tensors share memory with the numpy arrays (no copy).
+            index, radius = self.neighbour_index, self.neighbour_radius
             self._torch_cache[device] = (
                 th.as_tensor(self.dataset_keys, device=device),
                 th.as_tensor(self.obs_mean, device=device),
                 th.as_tensor(self.obs_std, device=device),
+                None if index is None else th.as_tensor(index, device=device),
+                None if radius is None else th.as_tensor(radius, device=device),
             )
         return self._torch_cache[device]
 

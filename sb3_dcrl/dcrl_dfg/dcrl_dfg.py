@@ -26,7 +26,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import polyak_update
 
 from sb3_dcrl.common.buffers import DatasetConstraintSamples
-from sb3_dcrl.common.constraint import CostKind, DatasetConstraint
+from sb3_dcrl.common.constraint import CandidateQuery, CostKind, DatasetConstraint, set_kdtree_threads
 from sb3_dcrl.common.feasibility import dff_loss, reachability_target
 from sb3_dcrl.common.offline import DatasetSpec, OfflineAlgorithm
 from sb3_dcrl.common.policies import DCRLPolicy
@@ -75,7 +75,9 @@ class DCRL_DFG(OfflineAlgorithm):
         exact for those actions). On by default: on the idle 2-core project machine it made training
         1.76x faster on ``hopper-medium-v5`` and 1.17x on the toy car task; on a machine whose cores are
         busy with other work it can be slower (docs/benchmarks.md), then pass ``False``
-    :param neighbour_window: trajectory neighbours used as candidate bounds of the exact search
+    :param candidate_neighbours: nearest dataset states kept per dataset state as candidates of the exact
+        search; they certify most near-data queries without a KD-tree search (0: trajectory window only)
+    :param neighbour_window: trajectory neighbours used as candidates when ``candidate_neighbours=0``
     :param stats_window_size: SB3 logging window
     :param tensorboard_log: tensorboard log folder
     :param policy_kwargs: extra arguments of the policy (e.g. ``net_arch``)
@@ -106,7 +108,7 @@ class DCRL_DFG(OfflineAlgorithm):
         epsilon_percentile: float = 90.0,
         cost_kind: CostKind = "value",
         d_max: float | None = None,
-        dff_gamma: float = 0.99,
+        dff_gamma: float = 0.7,
         dff_lower_bound_coef: float = 1.0,
         lambda_init: float = 1.0,
         lambda_lr: float = 0.0,
@@ -114,6 +116,7 @@ class DCRL_DFG(OfflineAlgorithm):
         nn_action_weight: float = 0.0,
         normalize_states: bool = True,
         prefetch: bool = True,
+        candidate_neighbours: int = 32,
         neighbour_window: int = 2,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -150,6 +153,7 @@ class DCRL_DFG(OfflineAlgorithm):
         self.lambda_max = lambda_max
         self.nn_action_weight = nn_action_weight
         self.prefetch = prefetch
+        self.candidate_neighbours = candidate_neighbours
         self.neighbour_window = neighbour_window
         self._executor: ThreadPoolExecutor | None = None
         self._pending: _PreparedBatch | None = None
@@ -183,6 +187,7 @@ class DCRL_DFG(OfflineAlgorithm):
             "epsilon": self.epsilon,
             "epsilon_percentile": self.epsilon_percentile,
             "d_max": self.d_max,
+            "candidate_neighbours": self.candidate_neighbours,
             "neighbour_window": self.neighbour_window,
         }
 
@@ -250,14 +255,17 @@ class DCRL_DFG(OfflineAlgorithm):
         self.nn_timing["candidates"] += time.perf_counter() - candidates_start
         if self.prefetch:
             if self._executor is None:
-                self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dcrl-nn")
+                # OpenMP's thread count is per calling thread: set pykdtree's to 1 in the worker as well.
+                self._executor = ThreadPoolExecutor(
+                    max_workers=1, thread_name_prefix="dcrl-nn", initializer=set_kdtree_threads, initargs=(1,)
+                )
             return _PreparedBatch(batch, policy_actions, next_actions, self._executor.submit(self._distances, *args))
         return _PreparedBatch(batch, policy_actions, next_actions, self._distances(*args))
 
     def _distances(
         self,
-        policy_query: tuple[np.ndarray, np.ndarray, np.ndarray],
-        next_query: tuple[np.ndarray, np.ndarray, np.ndarray],
+        policy_query: CandidateQuery,
+        next_query: CandidateQuery,
         outside_query: tuple[np.ndarray, np.ndarray],
         inside: np.ndarray,
         outside: np.ndarray,
@@ -267,8 +275,8 @@ class DCRL_DFG(OfflineAlgorithm):
         constraint = self.constraint
         # One KD-tree call for the policy's and the next states' queries (a call has a fixed cost).
         n_policy = len(policy_query[1])
-        keys, bounds, candidates = (np.concatenate([p, q]) for p, q in zip(policy_query, next_query))
-        distances, nearest_all = constraint.refine(keys, bounds, candidates)
+        merged = CandidateQuery(*(np.concatenate([p, q]) for p, q in zip(policy_query, next_query)))
+        distances, nearest_all = constraint.refine(*merged)
         d_policy, nearest = distances[:n_policy], nearest_all[:n_policy]
         d_next = np.zeros(len(inside), dtype=np.float32)
         d_next[inside] = distances[n_policy:]
