@@ -165,7 +165,8 @@ def test_candidate_lists_longer_than_the_dataset_certify_every_query() -> None:
     actions = rng.uniform(-1, 1, (64, 2)).astype(np.float32)
     query = constraint.candidate_bounds(th.as_tensor(idx), th.as_tensor(actions))
     assert np.all(query.certified)
-    np.testing.assert_allclose(query.bound, brute_force(constraint, data, data.observations[idx], actions)[0], rtol=1e-5, atol=1e-5)
+    expected = brute_force(constraint, data, data.observations[idx], actions)[0]
+    np.testing.assert_allclose(query.bound, expected, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("neighbours", [0, 4, 32])

@@ -5,9 +5,10 @@ SB3's own ``train()`` on a ``ReplayBuffer`` filled with the dataset. DCRL_DFG is
 ``--warmup`` steps (the nearest-neighbour cost depends on how close the policy's actions are to
 the data, so step 0 is not representative), then both are timed in alternating rounds so that
 any drift of the machine's load hits both alike. Reported: gradient steps/s of each and their
-ratio, the share of DCRL_DFG's step time spent on nearest neighbours, the fraction of exact
-queries whose nearest key was not among the candidates (found by the bounded KD-tree search),
-and memory (RSS) against the raw dataset size.
+ratio, the share of DCRL_DFG's step time spent on nearest neighbours, the fallback rate (queries
+that the candidate lists did not certify, sent to the bounded KD-tree search), the fraction whose
+nearest key was not among the candidates, and memory (RSS) against the raw dataset size.
+``--init-model`` starts DCRL_DFG from a saved, trained model.
 
     python -m sb3_dcrl.benchmark throughput --dataset ~/.sb3_dcrl/datasets/hopper-medium-v5.hdf5 --env Hopper-v5
 """
@@ -64,6 +65,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-lists", action="store_true", help="also measure DCRL_DFG without candidate lists (candidate_neighbours=0)"
     )
     parser.add_argument("--model-kwargs", type=json.loads, default={}, help="JSON dict of extra DCRL_DFG arguments")
+    parser.add_argument(
+        "--init-model",
+        type=Path,
+        default=None,
+        help="a saved DCRL_DFG zip whose networks every DCRL_DFG variant starts from (a trained policy: the "
+        "nearest-neighbour cost depends on how close its actions are to the data); --warmup steps still run",
+    )
     parser.add_argument("--out", type=Path, default=Path("runs/throughput.json"))
 
 
@@ -88,6 +96,9 @@ def main(args: argparse.Namespace) -> None:
         variants["no_lists"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **{**kwargs, "candidate_neighbours": 0})  # type: ignore[arg-type]
     for model in variants.values():
         model.set_logger(configure(None, []))
+        if args.init_model is not None:
+            # Networks and optimiser states of the trained model; the dataset and its constraint stay.
+            model.set_parameters(str(args.init_model), exact_match=True)
 
     td3 = TD3("MlpPolicy", env, buffer_size=len(data), batch_size=256, policy_kwargs={"net_arch": [256, 256]}, seed=0)
     assert td3.replay_buffer is not None
@@ -109,6 +120,7 @@ def main(args: argparse.Namespace) -> None:
         "dcrl_setup_seconds": setup_seconds,
         "candidate_lists_seconds": variants["prefetch"].constraint.setup_seconds,
         "model_kwargs": args.model_kwargs,
+        "init_model": None if args.init_model is None else str(args.init_model),
         "rss_mib": {
             "start": rss_start,
             "after_dataset": rss_data,

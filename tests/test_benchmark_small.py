@@ -1,0 +1,44 @@
+"""Smoke tests of the throughput and DFF-discount experiments at a tiny budget (the real runs are in docs/)."""
+
+from __future__ import annotations
+
+import json
+
+from sb3_dcrl import DCRL_DFG
+from sb3_dcrl.benchmark import dff_gamma, throughput
+from sb3_dcrl.datasets import save_hdf5
+
+
+def test_throughput_reports_ratio_fallback_and_memory(tmp_path, pendulum_data, pendulum_env) -> None:
+    path = save_hdf5(pendulum_data, tmp_path / "pendulum.hdf5")
+    init = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, policy_kwargs={"net_arch": [256, 256]})
+    init.learn(10)
+    init.save(tmp_path / "init.zip")
+    out = tmp_path / "throughput.json"
+    args = ["--dataset", str(path), "--env", "Pendulum-v1", "--warmup", "4", "--steps", "6", "--rounds", "1"]
+    throughput.cli([*args, "--threads", "1", "--no-lists", "--init-model", str(tmp_path / "init.zip"), "--out", str(out)])
+    result = json.loads(out.read_text())
+    run = result["runs"]["threads=1"]
+    for name in ("prefetch", "no_lists"):
+        assert run[f"{name}_steps_per_s"] > 0 and run[f"{name}_ratio_to_td3"] > 0
+        assert 0.0 <= run[f"{name}_fallback_fraction"] <= 1.0
+    assert run["no_lists_fallback_fraction"] == 1.0  # without lists nothing is certified
+    assert result["rss_mib"]["peak"] >= result["rss_mib"]["start"] > 0
+    assert result["init_model"].endswith("init.zip")
+
+
+def test_dff_gamma_table_averages_over_seeds() -> None:
+    def record(gamma: float, seed: int, ood: float) -> dict:
+        probe = {"ood_rate": ood, "data_pairs_feasible": 0.5, "auroc_all": 0.6, "auroc_action_noise": 0.9}
+        return {
+            "dff_gamma": gamma,
+            "seed": seed,
+            "probe": [{"step": 500, **probe}, {"step": 3000, **probe, "ood_rate": ood / 2}],
+            "evaluation": {"return": 10.0 + seed, "success_rate": 1.0, "violation_rate": 0.0},
+        }
+
+    text = dff_gamma.table([record(0.99, 0, 0.8), record(0.99, 1, 0.6), record(0.5, 0, 0.2)])
+    lines = text.splitlines()
+    assert lines[2].startswith("| 0.99 | 2 | 0.700 ± 0.100 (step 500) → 0.350 ± 0.050 (step 3000)")
+    assert "10.500 ± 0.500" in lines[2]
+    assert lines[3].startswith("| 0.5 | 1 | 0.200 (step 500) → 0.100 (step 3000)")
