@@ -117,7 +117,7 @@ class DCRL_DFG(OfflineAlgorithm):
         epsilon_percentile: float = 90.0,
         cost_kind: CostKind = "value",
         d_max: float | None = None,
-        dff_gamma: float = 0.7,
+        dff_gamma: float = 0.5,
         dff_lower_bound_coef: float = 1.0,
         dff_target_noise: bool = False,
         lambda_init: float = 1.0,
