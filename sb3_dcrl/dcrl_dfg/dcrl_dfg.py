@@ -66,7 +66,10 @@ class DCRL_DFG(OfflineAlgorithm):
     :param epsilon_percentile: percentile of leave-one-out nearest-neighbour distances used as epsilon
     :param cost_kind: ``"value"`` (``h = min(d, d_max) - epsilon``) or ``"binary"`` (``h = 1[d > epsilon]``)
     :param d_max: clip of the distance in the value cost, > epsilon (``None``: ``epsilon + 2 * sqrt(action_dim)``)
-    :param dff_gamma: discount ``gamma_F`` of the DFF's reachability target
+    :param dff_gamma: discount ``gamma_F`` of the DFF's reachability target. 0.5 by default (DESIGN.md said
+        0.99): close to 1, an out-of-distribution policy makes every future infeasible, F is positive even on
+        the dataset's pairs and gives the actor no direction back to the data (measured on the toy car,
+        ``python -m sb3_dcrl.benchmark toycar-dff-gamma``; docs/dcrl_dfg.md)
     :param dff_target_noise: use the TD3 target action, smoothing noise included, as the DFF's next
         action ``a'`` (DESIGN.md §3 as first written). Off by default: the DFF then bootstraps with the
         deterministic target policy ``pi_target(s')``, the policy that acts; the noise alone (std 0.2 per
