@@ -16,6 +16,7 @@ EXPERIMENTS: dict[str, str] = {
     "learning-check": "sb3_dcrl.benchmark.learning_check:cli",
     "throughput": "sb3_dcrl.benchmark.throughput:cli",
     "dfi": "sb3_dcrl.benchmark.dfi:cli",
+    "scores": "sb3_dcrl.benchmark.scores:cli",
 }
 
 

@@ -1,0 +1,337 @@
+"""Peer algorithms from d3rlpy (TD3+BC, PRDC, IQL, CQL, BCQ, BEAR) on the package's HDF5 datasets.
+
+d3rlpy pins a Gymnasium version that clashes with this package, so the peers run in a separate
+Python environment. This file is that environment's entry point: it imports only the standard
+library and numpy at module level, and h5py, gymnasium and d3rlpy inside the functions that need
+them, so that ``sb3_dcrl.benchmark.scores`` can import its helpers (the run-log format, the
+evaluation protocol) without d3rlpy, and the peer Python can run it as a plain script::
+
+    /work/venv-peers/bin/python sb3_dcrl/benchmark/peers.py --algo td3_plus_bc \\
+        --dataset /work/data/hopper-medium-v5.hdf5 --env Hopper-v5 --steps 5000 --eval-every 500 \\
+        --eval-episodes 3 --seed 0 --out runs/peer_test
+
+Both sides write the same run log (:func:`append_evaluation`, :func:`write_result`), and both
+evaluate with :func:`evaluate_returns`, so a d3rlpy run and an in-package run are measured alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: File of one run's evaluations, one JSON object per line (``step``, ``returns``, ``seconds``).
+EVALUATIONS_FILE = "evaluations.jsonl"
+#: File written when a run has finished; its presence is what makes a run "done" on resume.
+RESULT_FILE = "result.json"
+
+#: d3rlpy hyperparameters of each peer: the values of d3rlpy's ``reproductions/offline/<script>``
+#: (d3rlpy 2.x), with the script named in ``source``. ``encoders`` maps a config field to the
+#: hidden units of a ``VectorEncoderFactory``; ``scalers`` names the preprocessing the script uses.
+PEER_ALGORITHMS: dict[str, dict[str, Any]] = {
+    "td3_plus_bc": {
+        "label": "TD3+BC (d3rlpy)",
+        "config": "TD3PlusBCConfig",
+        "source": "reproductions/offline/td3_plus_bc.py",
+        "kwargs": {
+            "actor_learning_rate": 3e-4,
+            "critic_learning_rate": 3e-4,
+            "batch_size": 256,
+            "target_smoothing_sigma": 0.2,
+            "target_smoothing_clip": 0.5,
+            "alpha": 2.5,
+            "update_actor_interval": 2,
+        },
+        "scalers": {"observation_scaler": "standard"},
+    },
+    "prdc": {
+        "label": "PRDC (d3rlpy)",
+        "config": "PRDCConfig",
+        "source": "reproductions/offline/prdc.py",
+        "kwargs": {
+            "actor_learning_rate": 3e-4,
+            "critic_learning_rate": 3e-4,
+            "batch_size": 256,
+            "target_smoothing_sigma": 0.2,
+            "target_smoothing_clip": 0.5,
+            "alpha": 2.5,
+            "update_actor_interval": 2,
+        },
+        "scalers": {"observation_scaler": "standard"},
+    },
+    "iql": {
+        "label": "IQL (d3rlpy)",
+        "config": "IQLConfig",
+        "source": "reproductions/offline/iql.py",
+        "kwargs": {
+            "actor_learning_rate": 3e-4,
+            "critic_learning_rate": 3e-4,
+            "batch_size": 256,
+            "weight_temp": 3.0,
+            "max_weight": 100.0,
+            "expectile": 0.7,
+        },
+        # The script anneals the actor's learning rate with a cosine over its whole budget.
+        "cosine_actor_lr": True,
+        "scalers": {"reward_scaler": "return_based_1000"},
+    },
+    "cql": {
+        "label": "CQL (d3rlpy)",
+        "config": "CQLConfig",
+        "source": "reproductions/offline/cql.py",
+        "kwargs": {
+            "actor_learning_rate": 1e-4,
+            "critic_learning_rate": 3e-4,
+            "temp_learning_rate": 1e-4,
+            "alpha_learning_rate": 3e-4,
+            "initial_alpha": float(np.e),
+            "batch_size": 256,
+            "n_action_samples": 10,
+            "alpha_threshold": 10.0,
+            # The script uses 10 for the "-medium-v0" datasets only, 5 otherwise.
+            "conservative_weight": 5.0,
+        },
+        "encoders": {"actor_encoder_factory": [256, 256], "critic_encoder_factory": [256, 256]},
+        "scalers": {},
+    },
+    "bcq": {
+        "label": "BCQ (d3rlpy)",
+        "config": "BCQConfig",
+        "source": "reproductions/offline/bcq.py",
+        "kwargs": {
+            "actor_learning_rate": 1e-3,
+            "critic_learning_rate": 1e-3,
+            "imitator_learning_rate": 1e-3,
+            "batch_size": 100,
+            "lam": 0.75,
+            "action_flexibility": 0.05,
+            "n_action_samples": 100,
+        },
+        "encoders": {
+            "actor_encoder_factory": [400, 300],
+            "critic_encoder_factory": [400, 300],
+            "imitator_encoder_factory": [750, 750],
+        },
+        "scalers": {},
+    },
+    "bear": {
+        "label": "BEAR (d3rlpy)",
+        "config": "BEARConfig",
+        "source": "reproductions/offline/bear.py",
+        "kwargs": {
+            "actor_learning_rate": 1e-4,
+            "critic_learning_rate": 3e-4,
+            "imitator_learning_rate": 3e-4,
+            "alpha_learning_rate": 1e-3,
+            "temp_learning_rate": 0.0,
+            "initial_temperature": 1e-20,
+            "batch_size": 256,
+            "mmd_sigma": 20.0,
+            # The script uses "gaussian" for halfcheetah, "laplacian" otherwise (set per task below).
+            "mmd_kernel": "laplacian",
+            "n_mmd_action_samples": 4,
+            "alpha_threshold": 0.05,
+            "n_target_samples": 10,
+            "n_action_samples": 100,
+            "warmup_steps": 40000,
+        },
+        "encoders": {"imitator_encoder_factory": [750, 750]},
+        "scalers": {},
+    },
+}
+
+
+# ---------------------------------------------------------------------------------------------- run log
+def append_evaluation(run_dir: str | Path, step: int, returns: Sequence[float], seconds: float) -> dict[str, Any]:
+    """Append one evaluation (gradient ``step``, per-episode ``returns``, training wall ``seconds``) to the run log."""
+    record = {"step": int(step), "returns": [float(r) for r in returns], "seconds": float(seconds)}
+    path = Path(run_dir) / EVALUATIONS_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        f.write(json.dumps(record) + "\n")
+    return record
+
+
+def read_evaluations(run_dir: str | Path) -> list[dict[str, Any]]:
+    """The evaluations of a run, in order (empty if none were written)."""
+    path = Path(run_dir) / EVALUATIONS_FILE
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def write_result(run_dir: str | Path, result: dict[str, Any]) -> None:
+    """Mark a run finished: ``result.json`` holds its settings and summary (written last, atomically)."""
+    path = Path(run_dir) / RESULT_FILE
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(path)
+
+
+def read_result(run_dir: str | Path) -> dict[str, Any] | None:
+    """The finished run's ``result.json``, or None while the run is not finished."""
+    path = Path(run_dir) / RESULT_FILE
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def reset_run(run_dir: str | Path) -> None:
+    """Remove the log of an unfinished run, so that a restart does not mix two partial runs."""
+    for name in (EVALUATIONS_FILE, RESULT_FILE):
+        (Path(run_dir) / name).unlink(missing_ok=True)
+
+
+# ---------------------------------------------------------------------------------------------- evaluation
+def evaluate_returns(
+    predict: Callable[[np.ndarray], np.ndarray], env_id: str, n_episodes: int, seed: int, max_episode_steps: int | None = None
+) -> list[float]:
+    """Undiscounted returns of ``n_episodes`` deterministic episodes; episode ``i`` is reset with ``seed + i``.
+
+    :param predict: maps one observation to one action in the environment's units
+    :param env_id: Gymnasium id
+    :param n_episodes: episodes
+    :param seed: reset seed of the first episode
+    :param max_episode_steps: passed to ``gym.make`` when given
+    """
+    import gymnasium as gym
+
+    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    env = gym.make(env_id, **kwargs)
+    returns = []
+    try:
+        for episode in range(n_episodes):
+            obs, _ = env.reset(seed=seed + episode)
+            total, done = 0.0, False
+            while not done:
+                obs, reward, terminated, truncated, _ = env.step(predict(np.asarray(obs, dtype=np.float32)))
+                total += float(reward)
+                done = terminated or truncated
+            returns.append(total)
+    finally:
+        env.close()
+    return returns
+
+
+def evaluation_seed(seed: int, evaluation: int) -> int:
+    """Reset seed of the first episode of the ``evaluation``-th evaluation of training seed ``seed``."""
+    return 100_000 + 1000 * seed + 10 * evaluation
+
+
+# ---------------------------------------------------------------------------------------------- d3rlpy
+def load_mdp_dataset(path: str | Path) -> Any:
+    """A d3rlpy ``MDPDataset`` from a D4RL-layout HDF5 file (observations, actions, rewards, terminals, timeouts)."""
+    import d3rlpy
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        arrays = {k: np.asarray(f[k]) for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    timeouts = arrays["timeouts"].astype(bool) & ~arrays["terminals"].astype(bool)
+    timeouts[-1] = timeouts[-1] or not arrays["terminals"][-1]  # d3rlpy needs the last episode closed
+    return d3rlpy.dataset.MDPDataset(
+        observations=arrays["observations"].astype(np.float32),
+        actions=arrays["actions"].astype(np.float32),
+        rewards=arrays["rewards"].astype(np.float32),
+        terminals=arrays["terminals"].astype(np.float32),
+        timeouts=timeouts.astype(np.float32),
+    )
+
+
+def make_peer(algo: str, env_id: str, steps: int, device: str = "cpu:0") -> Any:
+    """The d3rlpy algorithm ``algo`` with the hyperparameters of :data:`PEER_ALGORITHMS`."""
+    import d3rlpy
+
+    spec = PEER_ALGORITHMS[algo]
+    kwargs = dict(spec["kwargs"])
+    if algo == "bear" and "cheetah" in env_id.lower():
+        kwargs["mmd_kernel"] = "gaussian"
+    for field, units in spec.get("encoders", {}).items():
+        kwargs[field] = d3rlpy.models.encoders.VectorEncoderFactory(list(units))
+    scalers = {
+        "standard": lambda: d3rlpy.preprocessing.StandardObservationScaler(),
+        "return_based_1000": lambda: d3rlpy.preprocessing.ReturnBasedRewardScaler(multiplier=1000.0),
+    }
+    for field, name in spec.get("scalers", {}).items():
+        kwargs[field] = scalers[name]()
+    if spec.get("cosine_actor_lr"):
+        kwargs["actor_optim_factory"] = d3rlpy.optimizers.AdamFactory(
+            lr_scheduler_factory=d3rlpy.optimizers.CosineAnnealingLRFactory(T_max=steps)
+        )
+    return getattr(d3rlpy.algos, spec["config"])(**kwargs).create(device=device)
+
+
+def train_peer(
+    algo: str,
+    dataset: str | Path,
+    env_id: str,
+    seed: int,
+    steps: int,
+    eval_every: int,
+    eval_episodes: int,
+    out: str | Path,
+    device: str = "cpu:0",
+) -> dict[str, Any]:
+    """Train one peer for ``steps`` gradient steps, evaluating every ``eval_every`` steps; write its run log.
+
+    One JSON line per evaluation goes to stdout as well, for the caller's progress display.
+    """
+    import d3rlpy
+    import torch
+
+    torch.set_num_threads(1)
+    d3rlpy.seed(seed)
+    data = load_mdp_dataset(dataset)
+    model = make_peer(algo, env_id, steps, device)
+    reset_run(out)
+    train_seconds, start = 0.0, time.perf_counter()
+
+    def predict(obs: np.ndarray) -> np.ndarray:
+        return model.predict(obs[None])[0]
+
+    def on_epoch(algo_: Any, epoch: int, total_step: int) -> None:
+        nonlocal train_seconds, start
+        train_seconds += time.perf_counter() - start
+        returns = evaluate_returns(predict, env_id, eval_episodes, evaluation_seed(seed, epoch - 1))
+        print(json.dumps(append_evaluation(out, total_step, returns, train_seconds)), flush=True)
+        start = time.perf_counter()
+
+    # fit() rather than fitter(): PRDC builds its nearest-neighbour index in fit() only.
+    model.fit(
+        data,
+        n_steps=steps,
+        n_steps_per_epoch=eval_every,
+        experiment_name=f"{algo}_seed{seed}",
+        with_timestamp=False,
+        logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
+        show_progress=False,
+        save_interval=10**9,
+        epoch_callback=on_epoch,
+    )
+    return {"algo": algo, "steps": steps, "train_seconds": train_seconds, "d3rlpy": d3rlpy.__version__}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Command line of the peer runner (see the module docstring)."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algo", required=True, choices=sorted(PEER_ALGORITHMS))
+    parser.add_argument("--dataset", required=True, help="D4RL-layout HDF5 file")
+    parser.add_argument("--env", required=True, help="Gymnasium id for evaluation")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, required=True)
+    parser.add_argument("--eval-every", type=int, required=True)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--device", default="cpu:0")
+    parser.add_argument("--out", required=True, help="run folder (evaluations.jsonl, result-summary on stdout)")
+    args = parser.parse_args(argv)
+    result = train_peer(
+        args.algo, args.dataset, args.env, args.seed, args.steps, args.eval_every, args.eval_episodes, args.out, args.device
+    )
+    print("RESULT " + json.dumps(result), flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
