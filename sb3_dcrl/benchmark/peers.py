@@ -200,8 +200,7 @@ def evaluate_returns(
     """
     import gymnasium as gym
 
-    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    env = gym.make(env_id, **kwargs)
+    env = gym.make(env_id, max_episode_steps=max_episode_steps)
     returns = []
     try:
         for episode in range(n_episodes):
@@ -334,4 +333,4 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main(sys.argv[1:])

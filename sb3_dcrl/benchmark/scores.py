@@ -144,7 +144,6 @@ class DatasetInfo:
 
 def dataset_info(config: ScoresConfig, spec: str) -> DatasetInfo:
     """Label, env id, HDF5 file (if any, for the peers) and normalisation references of a dataset spec."""
-    from sb3_dcrl.datasets.loaders import load_dataset
     from sb3_dcrl.datasets.registry import registered_datasets
     from sb3_dcrl.datasets.scores import env_id_for, reference_scores
 
@@ -334,7 +333,7 @@ def run_scores(
                     summary = train_peer(config, info, algo, seed, folder, peer_python, bar)
                 else:
                     summary = train_in_package(config, info, algo, seed, folder, bar)
-            except Exception as error:  # noqa: BLE001 - one failed run must not stop the grid
+            except Exception as error:  # one failed run must not stop the grid
                 failures.append(f"{info.label} {algo} seed {seed}: {error}")
                 print(f"[scores] FAILED {failures[-1]}")
                 continue
@@ -476,7 +475,9 @@ def plot_curves(config: ScoresConfig, results: Sequence[dict[str, Any]], path: s
         ax.set_ylabel("normalised score")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7, loc="best")
-    fig.suptitle(f"{config.name}: {config.steps} steps, evaluation every {config.eval_every} ({config.eval_episodes} episodes)")
+    fig.suptitle(
+        f"{config.name}: {config.steps} steps, evaluation every {config.eval_every} ({config.eval_episodes} episodes)"
+    )
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -525,7 +526,8 @@ def write_report(
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    run_fields = ["dataset", "algo", "seed", "steps", "eval_every", "eval_episodes", "final_score", "final_return", "train_seconds"]
+    run_fields = ["dataset", "algo", "seed", "steps", "eval_every", "eval_episodes", "final_score", "final_return"]
+    run_fields.append("train_seconds")
     with (out / "runs.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=run_fields, extrasaction="ignore")
         writer.writeheader()

@@ -1,0 +1,177 @@
+"""Tests of the scores benchmark (sb3_dcrl.benchmark.scores) and its d3rlpy peer runner (without d3rlpy)."""
+
+from __future__ import annotations
+
+import json
+import stat
+import sys
+
+import numpy as np
+import pytest
+
+from sb3_dcrl.benchmark import peers
+from sb3_dcrl.benchmark import scores as bs
+from sb3_dcrl.datasets.loaders import save_npz
+from sb3_dcrl.envs import toy_car
+
+
+@pytest.fixture(scope="module")
+def toycar_file(tmp_path_factory):
+    """A small toy car dataset on disk (the benchmark takes dataset specs)."""
+    path = tmp_path_factory.mktemp("data") / "toycar-tiny.npz"
+    save_npz(toy_car.generate_dataset(1500, positive_fraction=0.5, seed=0), path)
+    return path
+
+
+def tiny_config(path, **overrides) -> bs.ScoresConfig:
+    values = {
+        "name": "tiny",
+        "datasets": [str(path)],
+        "envs": {str(path): toy_car.ENV_ID},
+        "algorithms": ["dcrl_dfg", "dcrl_dfi", "prdc_ablation", "bc", "td3_plus_bc"],
+        "seeds": [0, 1],
+        "steps": 20,
+        "eval_every": 10,
+        "eval_episodes": 1,
+        "final_evaluations": 2,
+        "algorithm_kwargs": {
+            "dcrl_dfi": {"rollout_freq": 10, "rollout_batch_size": 50, "dynamics_fit_kwargs": {"max_epochs": 1}}
+        },
+    }
+    values.update(overrides)
+    return bs.ScoresConfig(**values)
+
+
+def test_configs_are_checked_and_the_packaged_ones_load():
+    with pytest.raises(ValueError, match="Unknown algorithms"):
+        bs.ScoresConfig("x", ["d"], ["sac"], [0], 10, 5, 1, 1)
+    with pytest.raises(ValueError, match="multiple of eval_every"):
+        bs.ScoresConfig("x", ["d"], ["bc"], [0], 10, 3, 1, 1)
+    with pytest.raises(ValueError, match="final_evaluations"):
+        bs.ScoresConfig("x", ["d"], ["bc"], [0], 10, 5, 1, 3)
+    gpu = bs.load_config("gpu")
+    assert gpu.steps == 1_000_000 and gpu.eval_every == 5000 and gpu.eval_episodes == 10 and len(gpu.datasets) == 9
+    assert set(gpu.algorithms) == set(bs.ALGORITHMS)
+    cpu = bs.load_config("cpu", seeds=[3])
+    assert cpu.seeds == [3] and set(cpu.algorithms) == set(bs.ALGORITHMS)
+    assert bs.load_config("quick").algorithms == ["dcrl_dfg", "dcrl_dfi", "prdc_ablation", "bc"]
+    with pytest.raises(FileNotFoundError, match="quick"):
+        bs.load_config("nonexistent")
+
+
+def test_peer_hyperparameters_name_their_source():
+    for algo, spec in peers.PEER_ALGORITHMS.items():
+        assert spec["source"] == f"reproductions/offline/{algo}.py"
+        assert spec["config"].endswith("Config") and spec["kwargs"]["batch_size"] in (100, 256)
+
+
+def test_grid_runs_resumes_and_reports_from_stored_results(toycar_file, tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv(bs.PEER_PYTHON_ENV, raising=False)
+    config = tiny_config(toycar_file)
+    results = bs.run_scores(config, tmp_path, progress=False)
+    assert "no peer Python with d3rlpy" in capsys.readouterr().out
+    assert len(results) == 8 and {r["algo"] for r in results} == {"dcrl_dfg", "dcrl_dfi", "prdc_ablation", "bc"}
+    for r in results:
+        assert r["steps_curve"] == [10, 20] and np.isfinite(r["final_score"])
+        assert r["final_score"] == pytest.approx(np.mean(r["score_curve"]))
+    report = bs.write_report(config, results, tmp_path)
+    text = report.read_text()
+    assert "| toycar-tiny |" in text and text.count("(n = 2)") == 4 and "PRDC ablation" in text
+    assert (tmp_path / "curves.png").stat().st_size > 1000
+    rows = (tmp_path / "scores.csv").read_text().splitlines()
+    assert len(rows) == 5 and rows[0].startswith("dataset,algo,label,score_mean")
+
+    # A second call redoes nothing.
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished run was trained again")
+
+    monkeypatch.setattr(bs, "train_in_package", no_training)
+    again = bs.run_scores(config, tmp_path, progress=False)
+    assert "0 runs to do, 8 already finished" in capsys.readouterr().out
+    assert [r["final_score"] for r in again] == [r["final_score"] for r in results]
+
+    # The report is computed from the stored logs: editing one changes its cell.
+    folder = bs.run_dir(tmp_path, config, "toycar-tiny", "bc", 0)
+    _low, high = json.loads((folder / peers.RESULT_FILE).read_text())["reference_scores"]
+    (folder / peers.EVALUATIONS_FILE).write_text(
+        "".join(json.dumps({"step": s, "returns": [high], "seconds": 1.0}) + "\n" for s in (10, 20))
+    )
+    bc = next(r for r in bs.collect_results(tmp_path, config) if r["algo"] == "bc" and r["seed"] == 0)
+    assert bc["final_score"] == pytest.approx(100.0)
+
+    # An unfinished run (no result.json) is redone.
+    (folder / peers.RESULT_FILE).unlink()
+    calls = []
+    monkeypatch.setattr(bs, "train_in_package", lambda *a, **k: calls.append(a[2:4]) or {})
+    bs.run_scores(config, tmp_path, progress=False)
+    assert calls == [("bc", 0)]
+
+
+def test_report_marks_the_best_cell_and_where_dcrl_loses():
+    config = bs.ScoresConfig("t", ["d"], ["dcrl_dfg", "prdc_ablation", "iql"], [0, 1], 10, 5, 1, 1)
+    runs = [
+        {"dataset": "d", "algo": a, "seed": s, "steps": 10, "final_score": v + s, "train_seconds": 1.0}
+        for a, v in (("dcrl_dfg", 40.0), ("prdc_ablation", 30.0), ("iql", 60.0))
+        for s in (0, 1)
+    ]
+    rows = bs.summarize(runs)
+    assert [r["algo"] for r in rows] == ["dcrl_dfg", "prdc_ablation", "iql"]
+    table = bs.markdown_table(config, rows)
+    assert "| d | 40.5 ± 0.5 (n = 2) | 30.5 ± 0.5 (n = 2) | **60.5 ± 0.5 (n = 2)** |" in table
+    (line,) = bs.where_dcrl_loses(rows)
+    assert "DCRL-DFG, 40.5" in line and "IQL (d3rlpy) (60.5)" in line and "PRDC ablation" not in line
+
+
+def test_peer_lines_are_parsed():
+    seen = []
+    assert bs.parse_peer_line('{"step": 5, "returns": [1.0], "seconds": 0.1}\n', seen.append) == {}
+    assert bs.parse_peer_line("some d3rlpy log line", seen.append) == {}
+    assert bs.parse_peer_line('RESULT {"algo": "cql", "train_seconds": 2.0}') == {"algo": "cql", "train_seconds": 2.0}
+    assert seen == [{"step": 5, "returns": [1.0], "seconds": 0.1}]
+
+
+def test_peer_run_through_a_stand_in_python(tmp_path):
+    """train_peer() drives the peer runner's protocol; a stand-in script plays the d3rlpy side."""
+    fake = tmp_path / "fake-python"
+    fake.write_text(
+        f"#!{sys.executable}\n"
+        "import json, sys\n"
+        "args = dict(zip(sys.argv[2::2], sys.argv[3::2]))\n"
+        f"sys.path.insert(0, {str(peers.__file__.rsplit('/', 1)[0])!r})\n"
+        "import peers\n"
+        "for step in range(int(args['--eval-every']), int(args['--steps']) + 1, int(args['--eval-every'])):\n"
+        "    print(json.dumps(peers.append_evaluation(args['--out'], step, [float(step)], 0.5)))\n"
+        "print('RESULT ' + json.dumps({'algo': args['--algo'], 'train_seconds': 0.5}))\n"
+    )
+    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    config = bs.ScoresConfig("t", ["d.hdf5"], ["cql"], [0], 30, 10, 1, 1)
+    info = bs.DatasetInfo("d.hdf5", "d", "Hopper-v5", tmp_path / "d.hdf5", (0.0, 100.0))
+    folder = tmp_path / "run"
+    summary = bs.train_peer(config, info, "cql", 0, folder, str(fake))
+    assert summary == {"algo": "cql", "train_seconds": 0.5}
+    assert [e["step"] for e in peers.read_evaluations(folder)] == [10, 20, 30]
+    bad = tmp_path / "failing-python"
+    bad.write_text("#!/bin/sh\nexit 3\n")
+    bad.chmod(bad.stat().st_mode | stat.S_IEXEC)
+    with pytest.raises(RuntimeError, match="exit 3"):
+        bs.train_peer(config, info, "cql", 0, tmp_path / "bad", str(bad))
+
+
+def test_peer_skip_reasons(tmp_path):
+    info = bs.DatasetInfo("d.hdf5", "d", "Hopper-v5", tmp_path / "d.hdf5", (0.0, 1.0))
+    assert "no peer Python" in bs.peer_skip_reason(info, None)
+    assert "no HDF5 file" in bs.peer_skip_reason(info, "python")
+    (tmp_path / "d.hdf5").write_bytes(b"")
+    assert bs.peer_skip_reason(info, "python") is None
+    toycar = bs.DatasetInfo("t", "t", toy_car.ENV_ID, tmp_path / "d.hdf5", (0.0, 1.0))
+    assert "not a Gymnasium MuJoCo task" in bs.peer_skip_reason(toycar, "python")
+
+
+def test_evaluation_protocol_is_seeded():
+    def policy(obs):
+        return np.array([0.1 * obs[2]], dtype=np.float32)
+
+    a = peers.evaluate_returns(policy, "Pendulum-v1", 2, seed=5, max_episode_steps=20)
+    b = peers.evaluate_returns(policy, "Pendulum-v1", 2, seed=5, max_episode_steps=20)
+    assert a == b and len(a) == 2 and a[0] != a[1]
+    assert peers.evaluation_seed(1, 2) != peers.evaluation_seed(2, 1)
