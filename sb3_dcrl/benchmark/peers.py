@@ -313,6 +313,54 @@ def train_peer(
     return {"algo": algo, "steps": steps, "train_seconds": train_seconds, "d3rlpy": d3rlpy.__version__}
 
 
+def peak_rss_mib() -> float:
+    """Peak resident memory of this process so far, MiB (Linux reports ``ru_maxrss`` in KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def time_updates(algo: str, dataset: str | Path, env_id: str, warmup: int, steps: int, rounds: int) -> dict[str, Any]:
+    """Gradient steps per second of a peer: ``warmup`` steps through ``fit()`` (which builds the scalers and,
+    for PRDC, the nearest-neighbour index), then ``rounds`` timed loops of ``steps`` sample + ``update()``
+    calls, the body of d3rlpy's own training loop.
+    """
+    import d3rlpy
+    import torch
+
+    torch.set_num_threads(1)
+    d3rlpy.seed(0)
+    data = load_mdp_dataset(dataset)
+    rss_data = peak_rss_mib()
+    model = make_peer(algo, env_id, warmup + steps * rounds)
+    model.fit(
+        data,
+        n_steps=warmup,
+        n_steps_per_epoch=warmup,
+        with_timestamp=False,
+        logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
+        show_progress=False,
+        save_interval=10**9,
+    )
+    batch_size = PEER_ALGORITHMS[algo]["kwargs"]["batch_size"]
+    rates = []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(steps):
+            model.update(data.sample_transition_batch(batch_size))
+        rates.append(steps / (time.perf_counter() - start))
+    return {
+        "algo": algo,
+        "transitions": int(data.buffer.transition_count),
+        "batch_size": batch_size,
+        "steps_per_s": float(np.mean(rates)),
+        "steps_per_s_rounds": rates,
+        "peak_rss_mib_after_dataset": rss_data,
+        "peak_rss_mib": peak_rss_mib(),
+        "d3rlpy": d3rlpy.__version__,
+    }
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """Command line of the peer runner (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -320,12 +368,20 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--dataset", required=True, help="D4RL-layout HDF5 file")
     parser.add_argument("--env", required=True, help="Gymnasium id for evaluation")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--steps", type=int, required=True)
-    parser.add_argument("--eval-every", type=int, required=True)
+    parser.add_argument("--steps", type=int, required=True, help="training steps (timed steps per round with --throughput)")
+    parser.add_argument("--throughput", action="store_true", help="time gradient steps instead of training a run")
+    parser.add_argument("--warmup", type=int, default=500, help="--throughput: steps before timing")
+    parser.add_argument("--rounds", type=int, default=3, help="--throughput: timed rounds")
+    parser.add_argument("--eval-every", type=int, default=None)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--device", default="cpu:0")
-    parser.add_argument("--out", required=True, help="run folder (evaluations.jsonl, result-summary on stdout)")
+    parser.add_argument("--out", default=None, help="run folder (evaluations.jsonl; the summary goes to stdout)")
     args = parser.parse_args(argv)
+    if args.throughput:
+        print("RESULT " + json.dumps(time_updates(args.algo, args.dataset, args.env, args.warmup, args.steps, args.rounds)))
+        return
+    if args.eval_every is None or args.out is None:
+        parser.error("training a run needs --eval-every and --out")
     result = train_peer(
         args.algo, args.dataset, args.env, args.seed, args.steps, args.eval_every, args.eval_episodes, args.out, args.device
     )

@@ -144,16 +144,25 @@ class DatasetInfo:
 
 def dataset_info(config: ScoresConfig, spec: str) -> DatasetInfo:
     """Label, env id, HDF5 file (if any, for the peers) and normalisation references of a dataset spec."""
-    from sb3_dcrl.datasets.registry import registered_datasets
     from sb3_dcrl.datasets.scores import env_id_for, reference_scores
 
     path = Path(spec).expanduser()
-    entry = registered_datasets().get(spec)
-    hdf5 = path if path.suffix in (".hdf5", ".h5") else (entry.path() if entry is not None else None)
     data = _load(spec)
     env_id = config.envs.get(spec) or data.metadata.get("env_id") or env_id_for(spec)
     label = path.stem if path.suffix else spec
-    return DatasetInfo(spec, label, str(env_id), hdf5, reference_scores(str(env_id), data.metadata))
+    return DatasetInfo(spec, label, str(env_id), hdf5_path(spec), reference_scores(str(env_id), data.metadata))
+
+
+def hdf5_path(spec: str | Path) -> Path | None:
+    """The HDF5 file behind a dataset spec (a path or a registered name), or None if it has none."""
+    from sb3_dcrl.datasets.registry import registered_datasets
+
+    path = Path(spec).expanduser()
+    if path.suffix in (".hdf5", ".h5"):
+        return path
+    entry = registered_datasets().get(str(spec))
+    path_of_entry = entry.path() if entry is not None else None
+    return path_of_entry if path_of_entry is not None and path_of_entry.suffix in (".hdf5", ".h5") else None
 
 
 @functools.lru_cache(maxsize=2)

@@ -60,6 +60,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to measure")
     parser.add_argument("--no-prefetch", action="store_true", help="also measure DCRL_DFG with prefetch=False")
+    parser.add_argument("--dfi", action="store_true", help="also time DCRL_DFI (its dynamics fit is not timed)")
+    parser.add_argument("--dfi-dynamics-epochs", type=int, default=5, help="cap on DCRL_DFI's dynamics fit epochs")
+    parser.add_argument(
+        "--peer-python", default=None, help="Python with d3rlpy: also time d3rlpy's TD3+BC and PRDC (in that process)"
+    )
     parser.add_argument("--out", type=Path, default=Path("runs/throughput.json"))
 
 
@@ -80,6 +85,11 @@ def main(args: argparse.Namespace) -> None:
     rss_dcrl = rss_mib()
     if args.no_prefetch:
         variants["inline"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=False, **kwargs)  # type: ignore[arg-type]
+    if args.dfi:
+        from sb3_dcrl import DCRL_DFI
+
+        dfi_kwargs = {"dynamics_fit_kwargs": {"max_epochs": args.dfi_dynamics_epochs}}
+        variants["dfi"] = DCRL_DFI("MlpPolicy", env, dataset=data, **kwargs, **dfi_kwargs)  # type: ignore[arg-type]
     for model in variants.values():
         model.set_logger(configure(None, []))
 
@@ -143,11 +153,35 @@ def main(args: argparse.Namespace) -> None:
         results["runs"][f"threads={threads}"] = run
         print(f"torch threads {threads}: " + ", ".join(f"{k} {v:.3g}" for k, v in run.items()))
     results["rss_mib"]["peak"] = rss_mib("VmHWM")
+    if args.peer_python:
+        results["peers"] = time_peers(args)
     results["ood_rate_at_timing"] = float(np.mean(variants["prefetch"]._train_stats.get("train/ood_rate", [float("nan")])))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     print(json.dumps(results["rss_mib"], indent=2))
     print(f"results written to {args.out}")
+
+
+def time_peers(args: argparse.Namespace) -> dict[str, dict]:
+    """Steps/s and peak RSS of d3rlpy's TD3+BC and PRDC on the same file, each in its own peer-Python process."""
+    import subprocess
+
+    from sb3_dcrl.benchmark import peers
+    from sb3_dcrl.benchmark.scores import dataset_info, load_config
+
+    info = dataset_info(
+        load_config("quick", datasets=[str(args.dataset)], envs={str(args.dataset): args.env}), str(args.dataset)
+    )
+    if info.hdf5 is None:
+        raise SystemExit(f"--peer-python needs an HDF5 dataset, got {args.dataset!r}.")
+    results = {}
+    for algo in ("td3_plus_bc", "prdc"):
+        command = [args.peer_python, peers.__file__, "--throughput", "--algo", algo, "--dataset", str(path)]
+        command += ["--env", args.env, "--warmup", str(args.warmup), "--steps", str(args.steps), "--rounds", str(args.rounds)]
+        lines = subprocess.run(command, capture_output=True, text=True, check=True).stdout.splitlines()
+        results[algo] = json.loads(next(line for line in lines if line.startswith("RESULT "))[len("RESULT ") :])
+        print(f"d3rlpy {algo}: {results[algo]['steps_per_s']:.3g} steps/s, peak RSS {results[algo]['peak_rss_mib']:.0f} MiB")
+    return results
 
 
 def cli(argv: list[str] | None = None) -> None:
