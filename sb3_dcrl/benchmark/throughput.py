@@ -167,12 +167,10 @@ def time_peers(args: argparse.Namespace) -> dict[str, dict]:
     import subprocess
 
     from sb3_dcrl.benchmark import peers
-    from sb3_dcrl.benchmark.scores import dataset_info, load_config
+    from sb3_dcrl.benchmark.scores import hdf5_path
 
-    info = dataset_info(
-        load_config("quick", datasets=[str(args.dataset)], envs={str(args.dataset): args.env}), str(args.dataset)
-    )
-    if info.hdf5 is None:
+    path = hdf5_path(args.dataset)
+    if path is None:
         raise SystemExit(f"--peer-python needs an HDF5 dataset, got {args.dataset!r}.")
     results = {}
     for algo in ("td3_plus_bc", "prdc"):
