@@ -175,3 +175,13 @@ def test_evaluation_protocol_is_seeded():
     b = peers.evaluate_returns(policy, "Pendulum-v1", 2, seed=5, max_episode_steps=20)
     assert a == b and len(a) == 2 and a[0] != a[1]
     assert peers.evaluation_seed(1, 2) != peers.evaluation_seed(2, 1)
+
+
+def test_nearest_neighbour_cost_against_dataset_size(pendulum_data, pendulum_env):
+    from sb3_dcrl.benchmark.throughput import nn_scaling
+
+    rows = nn_scaling(pendulum_data, pendulum_env.action_space, [100, len(pendulum_data)], batches=2, batch_size=16)
+    assert [r["transitions"] for r in rows] == [100, len(pendulum_data)]
+    for row in rows:
+        assert {"setup_seconds", "noise0.05_ms", "noise0.2_ms", "uniform_ms"} <= set(row)
+        assert all(np.isfinite(v) and v >= 0 for v in row.values())

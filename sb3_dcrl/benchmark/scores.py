@@ -459,6 +459,26 @@ def where_dcrl_loses(rows: Sequence[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def hyperparameter_table(config: ScoresConfig) -> str:
+    """Markdown table of each algorithm's settings in ``config``: in-package variants (their keyword
+    arguments over the class defaults) and d3rlpy peers (the values of d3rlpy's reproduction scripts)."""
+    lines = ["| algorithm | settings | where the defaults come from |", "|---|---|---|"]
+    for algo in config.algorithms:
+        if algo in IN_PACKAGE_ALGORITHMS:
+            spec = IN_PACKAGE_ALGORITHMS[algo]
+            values = {**spec["kwargs"], **config.algorithm_kwargs.get(algo, {})}
+            source = f"`sb3_dcrl` defaults of `{spec['class']}`, with these keyword arguments"
+        else:
+            spec = peers.PEER_ALGORITHMS[algo]
+            values = {**spec["kwargs"], **spec.get("encoders", {}), **spec.get("scalers", {})}
+            if spec.get("cosine_actor_lr"):
+                values["actor_lr_schedule"] = "cosine over the run"
+            source = f"d3rlpy `{spec['source']}` (d3rlpy 2.x), `{spec['config']}`"
+        text = ", ".join(f"{k} = {v}" for k, v in values.items()) or "class defaults"
+        lines.append(f"| {algorithm_label(algo)} | {text} | {source} |")
+    return "\n".join(lines)
+
+
 def plot_curves(config: ScoresConfig, results: Sequence[dict[str, Any]], path: str | Path) -> None:
     """Learning curves: normalised score against gradient steps, mean ± std over seeds, one panel per dataset."""
     import matplotlib
@@ -513,6 +533,10 @@ def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plo
             *losses,
             "",
             f"![learning curves]({plot_name})",
+            "",
+            "Settings of each algorithm in this configuration:",
+            "",
+            hyperparameter_table(config),
             "",
         ]
     )

@@ -63,6 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dfi", action="store_true", help="also time DCRL_DFI (its dynamics fit is not timed)")
     parser.add_argument("--dfi-dynamics-epochs", type=int, default=5, help="cap on DCRL_DFI's dynamics fit epochs")
     parser.add_argument(
+        "--nn-sizes", type=int, nargs="*", default=[], help="also time exact nearest-neighbour batches on dataset prefixes"
+    )
+    parser.add_argument(
         "--peer-python", default=None, help="Python with d3rlpy: also time d3rlpy's TD3+BC and PRDC (in that process)"
     )
     parser.add_argument("--out", type=Path, default=Path("runs/throughput.json"))
@@ -155,11 +158,56 @@ def main(args: argparse.Namespace) -> None:
     results["rss_mib"]["peak"] = rss_mib("VmHWM")
     if args.peer_python:
         results["peers"] = time_peers(args)
+    if args.nn_sizes:
+        results["nn_scaling"] = nn_scaling(data, env.action_space, args.nn_sizes)  # type: ignore[arg-type]
     results["ood_rate_at_timing"] = float(np.mean(variants["prefetch"]._train_stats.get("train/ood_rate", [float("nan")])))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     print(json.dumps(results["rss_mib"], indent=2))
     print(f"results written to {args.out}")
+
+
+def nn_scaling(
+    data: OfflineDataset,
+    action_space: gym.spaces.Box,
+    sizes: list[int],
+    batches: int = 20,
+    batch_size: int = 256,
+    noises: tuple[float, ...] = (0.05, 0.2),
+    seed: int = 0,
+) -> list[dict]:
+    """Time of one exact distance batch (DCRL_DFG's training path, ``distance_at_indices``) against dataset size.
+
+    Each size is the dataset's first ``n`` transitions (whole episodes, one cut). Queries are dataset
+    states with their own action plus Gaussian noise of std ``noise`` (in ``[-1, 1]`` units, clipped),
+    and with uniformly random actions, the range the design's measurements span.
+    """
+    from sb3_dcrl.common.constraint import DatasetConstraint
+
+    rng = np.random.default_rng(seed)
+    rows = []
+    for n in sizes:
+        sub = data.subset(slice(0, min(n, len(data))))
+        start = time.perf_counter()
+        constraint = DatasetConstraint(sub, action_space=action_space)
+        build = time.perf_counter() - start
+        scaled = constraint.scale_actions(sub.actions)
+        row: dict = {"transitions": len(sub), "setup_seconds": build, "epsilon": constraint.epsilon}
+        for noise in (*noises, None):
+            times = []
+            for _ in range(batches):
+                idx = rng.integers(0, len(sub), batch_size)
+                if noise is None:
+                    actions = rng.uniform(-1.0, 1.0, (batch_size, sub.action_dim))
+                else:
+                    actions = np.clip(scaled[idx] + rng.normal(0.0, noise, (batch_size, sub.action_dim)), -1.0, 1.0)
+                start = time.perf_counter()
+                constraint.distance_at_indices(th.as_tensor(idx), th.as_tensor(actions, dtype=th.float32))
+                times.append(time.perf_counter() - start)
+            row["uniform_ms" if noise is None else f"noise{noise}_ms"] = 1000 * float(np.median(times))
+        rows.append(row)
+        print("nearest neighbours: " + ", ".join(f"{k} {v:.3g}" for k, v in row.items()))
+    return rows
 
 
 def time_peers(args: argparse.Namespace) -> dict[str, dict]:
