@@ -13,7 +13,7 @@ with open(os.path.join(os.path.dirname(__file__), "..", "sb3_dcrl", "version.txt
 extensions = ["myst_parser", "sphinx.ext.autodoc", "sphinx.ext.napoleon", "sphinx.ext.viewcode"]
 source_suffix = {".md": "markdown", ".rst": "restructuredtext"}
 myst_enable_extensions = ["colon_fence", "dollarmath"]
-exclude_patterns = ["_build"]
+exclude_patterns = ["_build", "_static/*.md"]  # generated fragments, included by the pages
 autodoc_mock_imports = ["mujoco"]
 autodoc_typehints = "description"
 try:
