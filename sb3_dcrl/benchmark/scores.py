@@ -414,8 +414,9 @@ def summarize(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return sorted(rows, key=lambda r: (r["dataset"], order[r["algo"]]))
 
 
-def markdown_table(config: ScoresConfig, rows: Sequence[dict[str, Any]]) -> str:
-    """Datasets × algorithms; each cell ``mean ± std (n = seeds)`` of the normalised score."""
+def markdown_table(config: ScoresConfig, rows: Sequence[dict[str, Any]], seconds: bool = False) -> str:
+    """Datasets × algorithms; each cell ``mean ± std (n = seeds)`` of the normalised score (the best in
+    bold), or with ``seconds`` the mean training time of a run (evaluations excluded)."""
     datasets = list(dict.fromkeys(r["dataset"] for r in rows))
     algos = [a for a in config.algorithms if any(r["algo"] == a for r in rows)]
     cell = {(r["dataset"], r["algo"]): r for r in rows}
@@ -430,6 +431,9 @@ def markdown_table(config: ScoresConfig, rows: Sequence[dict[str, Any]]) -> str:
             r = cell.get((dataset, algo))
             if r is None:
                 cells.append("not run")
+                continue
+            if seconds:
+                cells.append(f"{r['train_seconds_mean']:.0f} s")
                 continue
             text = f"{r['score_mean']:.1f} ± {r['score_std']:.1f} (n = {r['seeds']})"
             cells.append(f"**{text}**" if r["score_mean"] == best else text)
@@ -533,6 +537,10 @@ def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plo
             *losses,
             "",
             f"![learning curves]({plot_name})",
+            "",
+            "Training time of a run (mean over its seeds; evaluations excluded, one torch thread):",
+            "",
+            markdown_table(config, rows, seconds=True),
             "",
             "Settings of each algorithm in this configuration:",
             "",
