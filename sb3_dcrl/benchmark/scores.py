@@ -491,7 +491,7 @@ def plot_curves(config: ScoresConfig, results: Sequence[dict[str, Any]], path: s
     import matplotlib.pyplot as plt
 
     datasets = list(dict.fromkeys(r["dataset"] for r in results))
-    fig, axes = plt.subplots(1, max(1, len(datasets)), figsize=(5.0 * max(1, len(datasets)), 3.8), squeeze=False)
+    fig, axes = plt.subplots(1, max(1, len(datasets)), figsize=(5.5 * max(1, len(datasets)), 4.8), squeeze=False)
     colors = plt.get_cmap("tab10")
     for ax, dataset in zip(axes[0], datasets, strict=False):
         for i, algo in enumerate(ALGORITHMS):
@@ -507,11 +507,13 @@ def plot_curves(config: ScoresConfig, results: Sequence[dict[str, Any]], path: s
         ax.set_xlabel("gradient steps")
         ax.set_ylabel("normalised score")
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7, loc="best")
+    # One legend under the panels: inside a panel it hides the curves.
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(4, max(1, len(labels))), fontsize=7, frameon=False)
     fig.suptitle(
         f"{config.name}: {config.steps} steps, evaluation every {config.eval_every} ({config.eval_episodes} episodes)"
     )
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.12 + 0.03 * (len(labels) // 4), 1.0, 1.0))
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
