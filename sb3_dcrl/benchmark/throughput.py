@@ -139,6 +139,8 @@ def main(args: argparse.Namespace) -> None:
                 model.learn(args.steps, reset_num_timesteps=False)
                 timings[name].append(args.steps / (time.perf_counter() - start))
                 timing = model.nn_timing
+                if timing["step"] <= 0:
+                    continue  # DCRL_DFI's own training loop does not fill the step timing
                 shares.setdefault(f"{name}_nn_blocking_share", []).append(
                     (timing["wait"] + timing["candidates"]) / timing["step"]
                 )
