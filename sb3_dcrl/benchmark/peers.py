@@ -313,11 +313,19 @@ def train_peer(
     return {"algo": algo, "steps": steps, "train_seconds": train_seconds, "d3rlpy": d3rlpy.__version__}
 
 
-def peak_rss_mib() -> float:
-    """Peak resident memory of this process so far, MiB (Linux reports ``ru_maxrss`` in KiB)."""
-    import resource
+def rss_mib(field: str = "VmRSS") -> float:
+    """Resident memory of this process (``VmRSS``) or its peak (``VmHWM``), MiB (Linux; NaN elsewhere).
 
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    Not ``getrusage``'s ``ru_maxrss``: Linux carries that over from the parent across ``fork``/``exec``.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
 
 
 def time_updates(algo: str, dataset: str | Path, env_id: str, warmup: int, steps: int, rounds: int) -> dict[str, Any]:
@@ -331,7 +339,7 @@ def time_updates(algo: str, dataset: str | Path, env_id: str, warmup: int, steps
     torch.set_num_threads(1)
     d3rlpy.seed(0)
     data = load_mdp_dataset(dataset)
-    rss_data = peak_rss_mib()
+    rss_data = rss_mib()
     model = make_peer(algo, env_id, warmup + steps * rounds)
     model.fit(
         data,
@@ -355,8 +363,8 @@ def time_updates(algo: str, dataset: str | Path, env_id: str, warmup: int, steps
         "batch_size": batch_size,
         "steps_per_s": float(np.mean(rates)),
         "steps_per_s_rounds": rates,
-        "peak_rss_mib_after_dataset": rss_data,
-        "peak_rss_mib": peak_rss_mib(),
+        "rss_mib_after_dataset": rss_data,
+        "peak_rss_mib": rss_mib("VmHWM"),
         "d3rlpy": d3rlpy.__version__,
     }
 

@@ -27,17 +27,9 @@ from stable_baselines3 import TD3
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import configure
 
+from sb3_dcrl.benchmark.peers import rss_mib
 from sb3_dcrl.datasets.loaders import load_dataset
 from sb3_dcrl.datasets.offline import OfflineDataset
-
-
-def rss_mib(field: str = "VmRSS") -> float:
-    """Resident memory of this process (``VmRSS``) or its peak (``VmHWM``), MiB (Linux)."""
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(field + ":"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def fill_replay_buffer(buffer: ReplayBuffer, data: OfflineDataset) -> None:
