@@ -146,11 +146,15 @@ def dataset_info(config: ScoresConfig, spec: str) -> DatasetInfo:
     """Label, env id, HDF5 file (if any, for the peers) and normalisation references of a dataset spec."""
     from sb3_dcrl.datasets.scores import env_id_for, reference_scores
 
-    path = Path(spec).expanduser()
     data = _load(spec)
     env_id = config.envs.get(spec) or data.metadata.get("env_id") or env_id_for(spec)
-    label = path.stem if path.suffix else spec
-    return DatasetInfo(spec, label, str(env_id), hdf5_path(spec), reference_scores(str(env_id), data.metadata))
+    return DatasetInfo(spec, dataset_label(spec), str(env_id), hdf5_path(spec), reference_scores(str(env_id), data.metadata))
+
+
+def dataset_label(spec: str) -> str:
+    """The report's name of a dataset spec: a file's stem, or the registered name itself."""
+    path = Path(spec)
+    return path.stem if path.suffix else spec
 
 
 def hdf5_path(spec: str | Path) -> Path | None:
@@ -368,7 +372,7 @@ def collect_results(out: str | Path, config: ScoresConfig) -> list[dict[str, Any
     for path in sorted((Path(out) / "runs").glob(f"*/*/{config.budget}/seed*/{peers.RESULT_FILE}")):
         result = json.loads(path.read_text())
         settings = result["settings"]
-        if settings["dataset"] not in {Path(s).stem if Path(s).suffix else s for s in config.datasets}:
+        if settings["dataset"] not in {dataset_label(s) for s in config.datasets}:
             continue
         if settings["algo"] not in config.algorithms or settings["seed"] not in config.seeds:
             continue
