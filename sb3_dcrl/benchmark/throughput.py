@@ -28,17 +28,9 @@ from stable_baselines3 import TD3
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import configure
 
+from sb3_dcrl.benchmark.peers import rss_mib
 from sb3_dcrl.datasets.loaders import load_dataset
 from sb3_dcrl.datasets.offline import OfflineDataset
-
-
-def rss_mib(field: str = "VmRSS") -> float:
-    """Resident memory of this process (``VmRSS``) or its peak (``VmHWM``), MiB (Linux)."""
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(field + ":"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def fill_replay_buffer(buffer: ReplayBuffer, data: OfflineDataset) -> None:
@@ -72,6 +64,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="a saved DCRL_DFG zip whose networks every DCRL_DFG variant starts from (a trained policy: the "
         "nearest-neighbour cost depends on how close its actions are to the data); --warmup steps still run",
     )
+    parser.add_argument("--dfi", action="store_true", help="also time DCRL_DFI (its dynamics fit is not timed)")
+    parser.add_argument("--dfi-dynamics-epochs", type=int, default=5, help="cap on DCRL_DFI's dynamics fit epochs")
+    parser.add_argument(
+        "--nn-sizes", type=int, nargs="*", default=[], help="also time exact nearest-neighbour batches on dataset prefixes"
+    )
+    parser.add_argument(
+        "--peer-python", default=None, help="Python with d3rlpy: also time d3rlpy's TD3+BC and PRDC (in that process)"
+    )
     parser.add_argument("--out", type=Path, default=Path("runs/throughput.json"))
 
 
@@ -93,10 +93,16 @@ def main(args: argparse.Namespace) -> None:
     if args.no_prefetch:
         variants["inline"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=False, **kwargs)  # type: ignore[arg-type]
     if args.no_lists:
-        variants["no_lists"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **{**kwargs, "candidate_neighbours": 0})  # type: ignore[arg-type]
-    for model in variants.values():
+        no_lists = {**kwargs, "candidate_neighbours": 0}
+        variants["no_lists"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **no_lists)  # type: ignore[arg-type]
+    if args.dfi:
+        from sb3_dcrl import DCRL_DFI
+
+        dfi_kwargs = {"dynamics_fit_kwargs": {"max_epochs": args.dfi_dynamics_epochs}}
+        variants["dfi"] = DCRL_DFI("MlpPolicy", env, dataset=data, **kwargs, **dfi_kwargs)  # type: ignore[arg-type]
+    for name, model in variants.items():
         model.set_logger(configure(None, []))
-        if args.init_model is not None:
+        if args.init_model is not None and name != "dfi":
             # Networks and optimiser states of the trained model; the dataset and its constraint stay.
             model.set_parameters(str(args.init_model), exact_match=True)
 
@@ -147,6 +153,8 @@ def main(args: argparse.Namespace) -> None:
                 model.learn(args.steps, reset_num_timesteps=False)
                 timings[name].append(args.steps / (time.perf_counter() - start))
                 timing = model.nn_timing
+                if timing["step"] <= 0:
+                    continue  # DCRL_DFI's own training loop does not fill the step timing
                 shares.setdefault(f"{name}_nn_blocking_share", []).append(
                     (timing["wait"] + timing["candidates"]) / timing["step"]
                 )
@@ -169,11 +177,78 @@ def main(args: argparse.Namespace) -> None:
         results["runs"][f"threads={threads}"] = run
         print(f"torch threads {threads}: " + ", ".join(f"{k} {v:.3g}" for k, v in run.items()))
     results["rss_mib"]["peak"] = rss_mib("VmHWM")
+    if args.peer_python:
+        results["peers"] = time_peers(args)
+    if args.nn_sizes:
+        results["nn_scaling"] = nn_scaling(data, env.action_space, args.nn_sizes)  # type: ignore[arg-type]
     results["ood_rate_at_timing"] = float(np.mean(variants["prefetch"]._train_stats.get("train/ood_rate", [float("nan")])))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     print(json.dumps(results["rss_mib"], indent=2))
     print(f"results written to {args.out}")
+
+
+def nn_scaling(
+    data: OfflineDataset,
+    action_space: gym.spaces.Box,
+    sizes: list[int],
+    batches: int = 20,
+    batch_size: int = 256,
+    noises: tuple[float, ...] = (0.05, 0.2),
+    seed: int = 0,
+) -> list[dict]:
+    """Time of one exact distance batch (DCRL_DFG's training path, ``distance_at_indices``) against dataset size.
+
+    Each size is the dataset's first ``n`` transitions (whole episodes, one cut). Queries are dataset
+    states with their own action plus Gaussian noise of std ``noise`` (in ``[-1, 1]`` units, clipped),
+    and with uniformly random actions, the range the design's measurements span.
+    """
+    from sb3_dcrl.common.constraint import DatasetConstraint
+
+    rng = np.random.default_rng(seed)
+    rows = []
+    for n in sizes:
+        sub = data.subset(slice(0, min(n, len(data))))
+        start = time.perf_counter()
+        constraint = DatasetConstraint(sub, action_space=action_space)
+        build = time.perf_counter() - start
+        scaled = constraint.scale_actions(sub.actions)
+        row: dict = {"transitions": len(sub), "setup_seconds": build, "epsilon": constraint.epsilon}
+        for noise in (*noises, None):
+            times = []
+            for _ in range(batches):
+                idx = rng.integers(0, len(sub), batch_size)
+                if noise is None:
+                    actions = rng.uniform(-1.0, 1.0, (batch_size, sub.action_dim))
+                else:
+                    actions = np.clip(scaled[idx] + rng.normal(0.0, noise, (batch_size, sub.action_dim)), -1.0, 1.0)
+                start = time.perf_counter()
+                constraint.distance_at_indices(th.as_tensor(idx), th.as_tensor(actions, dtype=th.float32))
+                times.append(time.perf_counter() - start)
+            row["uniform_ms" if noise is None else f"noise{noise}_ms"] = 1000 * float(np.median(times))
+        rows.append(row)
+        print("nearest neighbours: " + ", ".join(f"{k} {v:.3g}" for k, v in row.items()))
+    return rows
+
+
+def time_peers(args: argparse.Namespace) -> dict[str, dict]:
+    """Steps/s and peak RSS of d3rlpy's TD3+BC and PRDC on the same file, each in its own peer-Python process."""
+    import subprocess
+
+    from sb3_dcrl.benchmark import peers
+    from sb3_dcrl.benchmark.scores import hdf5_path
+
+    path = hdf5_path(args.dataset)
+    if path is None:
+        raise SystemExit(f"--peer-python needs an HDF5 dataset, got {args.dataset!r}.")
+    results = {}
+    for algo in ("td3_plus_bc", "prdc"):
+        command = [args.peer_python, peers.__file__, "--throughput", "--algo", algo, "--dataset", str(path)]
+        command += ["--env", args.env, "--warmup", str(args.warmup), "--steps", str(args.steps), "--rounds", str(args.rounds)]
+        lines = subprocess.run(command, capture_output=True, text=True, check=True).stdout.splitlines()
+        results[algo] = json.loads(next(line for line in lines if line.startswith("RESULT "))[len("RESULT ") :])
+        print(f"d3rlpy {algo}: {results[algo]['steps_per_s']:.3g} steps/s, peak RSS {results[algo]['peak_rss_mib']:.0f} MiB")
+    return results
 
 
 def cli(argv: list[str] | None = None) -> None:
