@@ -161,3 +161,21 @@ def test_the_callers_policy_kwargs_are_not_modified(pendulum_data, pendulum_env)
     policy_kwargs = {"net_arch": [32, 32]}
     DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs=policy_kwargs)
     assert policy_kwargs == {"net_arch": [32, 32]}
+
+
+@pytest.mark.parametrize("dff_target_noise", [False, True])
+def test_dff_next_action_is_the_deterministic_target_policy_unless_asked(
+    pendulum_data, pendulum_env, dff_target_noise: bool
+) -> None:
+    """The Q target uses TD3's smoothed action; the DFF's a' is pi_target(s') unless dff_target_noise."""
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_target_noise=dff_target_noise, seed=0)
+    obs = th.as_tensor(pendulum_data.observations[:64])
+    _, q_next, dff_next = model._policy_and_target_actions(obs, obs)
+    with th.no_grad():
+        deterministic = model.actor_target(obs)
+    assert not th.allclose(q_next, deterministic)  # smoothing noise, std 0.2
+    if dff_target_noise:
+        assert dff_next is q_next
+    else:
+        th.testing.assert_close(dff_next, deterministic)
+    model.learn(20)  # both paths train

@@ -40,7 +40,10 @@ class _PreparedBatch(NamedTuple):
 
     batch: DatasetConstraintSamples
     policy_actions: th.Tensor
+    #: the TD3 target action at s' (with smoothing noise), for the Q target
     next_actions: th.Tensor
+    #: the DFF's next action at s' (the same tensor when ``dff_target_noise``)
+    dff_next_actions: th.Tensor
     distances: Future | tuple[th.Tensor, th.Tensor, th.Tensor]
 
 
@@ -64,6 +67,11 @@ class DCRL_DFG(OfflineAlgorithm):
     :param cost_kind: ``"value"`` (``h = min(d, d_max) - epsilon``) or ``"binary"`` (``h = 1[d > epsilon]``)
     :param d_max: clip of the distance in the value cost, > epsilon (``None``: ``epsilon + 2 * sqrt(action_dim)``)
     :param dff_gamma: discount ``gamma_F`` of the DFF's reachability target
+    :param dff_target_noise: use the TD3 target action, smoothing noise included, as the DFF's next
+        action ``a'`` (DESIGN.md §3 as first written). Off by default: the DFF then bootstraps with the
+        deterministic target policy ``pi_target(s')``, the policy that acts; the noise alone (std 0.2 per
+        dimension) leaves the epsilon-ball on most datasets (epsilon = 0.16 on ``hopper-medium-v5``), which
+        made every next state a violation and every dataset pair look infeasible
     :param dff_lower_bound_coef: weight ``c_lb`` of the DFF lower-bound term at the policy's actions
     :param lambda_init: DFF weight ``lambda`` of the actor loss (its start value under dual ascent)
     :param lambda_lr: dual-ascent step ``eta``; 0 keeps ``lambda`` fixed
@@ -110,6 +118,7 @@ class DCRL_DFG(OfflineAlgorithm):
         d_max: float | None = None,
         dff_gamma: float = 0.7,
         dff_lower_bound_coef: float = 1.0,
+        dff_target_noise: bool = False,
         lambda_init: float = 1.0,
         lambda_lr: float = 0.0,
         lambda_max: float = 100.0,
@@ -148,6 +157,7 @@ class DCRL_DFG(OfflineAlgorithm):
         self.d_max = d_max
         self.dff_gamma = dff_gamma
         self.dff_lower_bound_coef = dff_lower_bound_coef
+        self.dff_target_noise = dff_target_noise
         self.lambda_ = float(lambda_init)
         self.lambda_lr = lambda_lr
         self.lambda_max = lambda_max
@@ -229,28 +239,40 @@ class DCRL_DFG(OfflineAlgorithm):
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     # ------------------------------------------------------------------------------------------ training
-    def _policy_and_target_actions(self, obs: th.Tensor, next_obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """``pi(s)`` and the TD3 target action ``clip(pi_target(s') + clip(noise, -c, c), -1, 1)``, without gradients."""
+    def _policy_and_target_actions(self, obs: th.Tensor, next_obs: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Without gradients: ``pi(s)``, the TD3 target action ``clip(pi_target(s') + clip(noise, -c, c), -1, 1)``
+        and the DFF's next action (``pi_target(s')``, or the TD3 target action when ``dff_target_noise``)."""
         with th.no_grad():
             policy_actions = self.actor(obs)
             target_actions = self.actor_target(next_obs)
             noise = th.randn_like(target_actions).mul_(self.target_policy_noise)
             noise = noise.clamp_(-self.target_noise_clip, self.target_noise_clip)
-            return policy_actions, (target_actions + noise).clamp_(-1.0, 1.0)
+            noisy = (target_actions + noise).clamp_(-1.0, 1.0)
+            return policy_actions, noisy, noisy if self.dff_target_noise else target_actions
+
+    def _target_feasibility(
+        self, next_obs: th.Tensor, next_actions: th.Tensor, dff_next_actions: th.Tensor, target_values: th.Tensor
+    ) -> th.Tensor:
+        """Target DFFs ``F_j_target(s', a')`` at the DFF's next action (reusing ``target_values`` when it is the TD3 one)."""
+        n_q = self.critic.n_critics
+        if dff_next_actions is next_actions:
+            return target_values[:, n_q:]
+        with th.no_grad():
+            return self.critic_target.all_values(next_obs, dff_next_actions, slice(n_q, None))
 
     def _prepare(self, batch: DatasetConstraintSamples) -> _PreparedBatch:
         """Policy and target actions of a batch, and its exact distance queries (in a worker if prefetching)."""
-        policy_actions, next_actions = self._policy_and_target_actions(batch.observations, batch.next_observations)
+        policy_actions, next_actions, dff_next = self._policy_and_target_actions(batch.observations, batch.next_observations)
         candidates_start = time.perf_counter()
         constraint = self.constraint
         # Candidate bounds on the training device now; the KD-tree refinement (GIL released) later.
         inside = batch.next_indices >= 0
         policy_query = constraint.candidate_bounds(batch.indices, policy_actions)
-        next_query = constraint.candidate_bounds(batch.next_indices[inside], next_actions[inside])
+        next_query = constraint.candidate_bounds(batch.next_indices[inside], dff_next[inside])
         # Next states that are not dataset states (episode ends) need a full query, except true
         # terminations, whose next state is never bootstrapped from.
         outside = (~inside) & (batch.dones[:, 0] < 0.5)
-        outside_query = (batch.next_observations[outside].cpu().numpy(), next_actions[outside].cpu().numpy())
+        outside_query = (batch.next_observations[outside].cpu().numpy(), dff_next[outside].cpu().numpy())
         args = (policy_query, next_query, outside_query, inside.cpu().numpy(), outside.cpu().numpy())
         self.nn_timing["candidates"] += time.perf_counter() - candidates_start
         if self.prefetch:
@@ -259,8 +281,8 @@ class DCRL_DFG(OfflineAlgorithm):
                 self._executor = ThreadPoolExecutor(
                     max_workers=1, thread_name_prefix="dcrl-nn", initializer=set_kdtree_threads, initargs=(1,)
                 )
-            return _PreparedBatch(batch, policy_actions, next_actions, self._executor.submit(self._distances, *args))
-        return _PreparedBatch(batch, policy_actions, next_actions, self._distances(*args))
+            return _PreparedBatch(batch, policy_actions, next_actions, dff_next, self._executor.submit(self._distances, *args))
+        return _PreparedBatch(batch, policy_actions, next_actions, dff_next, self._distances(*args))
 
     def _distances(
         self,
@@ -328,7 +350,10 @@ class DCRL_DFG(OfflineAlgorithm):
             target_values = self.critic_target.all_values(batch.next_observations, prepared.next_actions)
             next_q = target_values[:, :n_q].min(dim=1, keepdim=True).values
             target_q = batch.rewards + (1.0 - batch.dones) * self.gamma * next_q
-            target_f = reachability_target(cost, next_cost, target_values[:, n_q:], batch.dones, self.dff_gamma)
+            next_f = self._target_feasibility(
+                batch.next_observations, prepared.next_actions, prepared.dff_next_actions, target_values
+            )
+            target_f = reachability_target(cost, next_cost, next_f, batch.dones, self.dff_gamma)
 
         # The fused ensemble on the dataset pairs (all members), and its DFF members on the policy's pairs.
         data_values = self.critic.all_values(batch.observations, batch.actions)

@@ -330,6 +330,7 @@ class DCRL_DFI(DCRL_DFG):
                     "policy_actions": prepared.policy_actions,
                     "d_policy": d_policy[:, None],
                     "next_actions": prepared.next_actions,
+                    "dff_next_actions": prepared.dff_next_actions,
                 }
             )
         if n_model > 0:
@@ -338,16 +339,19 @@ class DCRL_DFI(DCRL_DFG):
         obs, actions, rewards, next_obs, dones = (batch[k] for k in ("obs", "actions", "rewards", "next_obs", "dones"))
         d_data, d_next, d_policy = batch["d_data"], batch["d_next"], batch["d_policy"]
         policy_actions, next_actions = batch["policy_actions"], batch["next_actions"]
+        # The concatenation makes new tensors: decide from the flag, not by identity.
+        dff_next = next_actions if self.dff_target_noise else batch["dff_next_actions"]
 
         with th.no_grad():
             target_values = self.critic_target.all_values(next_obs, next_actions)
+            next_f = self._target_feasibility(next_obs, next_actions, dff_next, target_values)
             next_q = target_values[:, :n_q].min(dim=1, keepdim=True).values
             target_q = rewards + (1.0 - dones) * self.gamma * next_q
             targets, policy_costs = [], []
             for level, eps in ((0, self.epsilon1_), (1, self.epsilon2_)):
-                cols = slice(n_q + 2 * level, n_q + 2 * level + 2)
                 cost, next_cost = self._cost(d_data, eps), self._cost(d_next, eps)
-                targets.append(reachability_target(cost, next_cost, target_values[:, cols], dones, self.dff_gamma))
+                cols = slice(2 * level, 2 * level + 2)
+                targets.append(reachability_target(cost, next_cost, next_f[:, cols], dones, self.dff_gamma))
                 policy_costs.append(self._cost(d_policy, eps))
 
         data_values = self.critic.all_values(obs, actions)
@@ -382,10 +386,10 @@ class DCRL_DFI(DCRL_DFG):
         constraint = self.constraint
         model, extras = self.model_buffer.sample_with_extras(n_model)
         origin = extras["origin"][:, 0].long()
-        policy_actions, next_actions = self._policy_and_target_actions(model.observations, model.next_observations)
+        policy_actions, next_actions, dff_next = self._policy_and_target_actions(model.observations, model.next_observations)
         d_policy = constraint.refine(*constraint.candidate_bounds(origin, policy_actions, obs=model.observations))[0]
         next_origin = (origin + 1).clamp_(max=len(constraint) - 1)
-        d_next = constraint.refine(*constraint.candidate_bounds(next_origin, next_actions, obs=model.next_observations))[0]
+        d_next = constraint.refine(*constraint.candidate_bounds(next_origin, dff_next, obs=model.next_observations))[0]
         return {
             "obs": model.observations,
             "actions": model.actions,
@@ -397,6 +401,7 @@ class DCRL_DFI(DCRL_DFG):
             "policy_actions": policy_actions,
             "d_policy": th.as_tensor(d_policy, device=self.device)[:, None],
             "next_actions": next_actions,
+            "dff_next_actions": dff_next,
         }
 
     def _dfi_actor_step(self, obs: th.Tensor) -> None:
