@@ -33,6 +33,10 @@ CostKind = Literal["value", "binary"]
 
 #: Floor of the state standard deviation used for normalisation (DESIGN.md §3).
 STD_FLOOR = 1e-3
+#: ``candidate_neighbours=None`` builds lists of this length ...
+AUTO_CANDIDATES = 32
+#: ... for states of at most this many dimensions (HalfCheetah and Walker2d have 17; Go1 47, Ant 105)
+AUTO_CANDIDATE_MAX_STATE_DIM = 17
 
 
 def set_kdtree_threads(n_threads: int) -> bool:
@@ -93,8 +97,12 @@ class DatasetConstraint:
         and the violation ``h`` can reach that diameter whatever the scale of epsilon
     :param candidate_neighbours: ``K``, the number of nearest dataset states (by state) kept per
         dataset state as candidates of its queries; they certify most queries near the data as exact
-        without a KD-tree search (``K * 4`` bytes per dataset pair, built once at construction).
-        0 falls back to the trajectory window ``neighbour_window``, which certifies nothing
+        without a KD-tree search (``K * 4`` bytes per dataset pair, built once at construction by one
+        K-NN query per dataset state). 0 falls back to the trajectory window ``neighbour_window``, which
+        certifies nothing. ``None`` (default): 32 for states of at most
+        :data:`AUTO_CANDIDATE_MAX_STATE_DIM` dimensions, else 0 — the K-NN build degrades towards brute
+        force in high dimension (measured: 22 s for Hopper's 860k 11-dim states, but 225 s for just
+        2000 of Go1's 47-dim states)
     :param neighbour_window: with ``candidate_neighbours=0``, dataset pairs ``i - w .. i + w`` are the
         candidates (upper bounds) of a query at dataset state ``i``
     :param calibration_samples: number of dataset keys used for the epsilon calibration
@@ -114,7 +122,7 @@ class DatasetConstraint:
         epsilon: float | None = None,
         epsilon_percentile: float = 90.0,
         d_max: float | None = None,
-        candidate_neighbours: int = 32,
+        candidate_neighbours: int | None = None,
         neighbour_window: int = 2,
         calibration_samples: int = 5_000,
         seed: int | None = 0,
@@ -129,6 +137,8 @@ class DatasetConstraint:
             raise ValueError(f"epsilon must be finite, got {epsilon}.")
         if neighbour_window < 0:
             raise ValueError(f"neighbour_window must be >= 0, got {neighbour_window}.")
+        if candidate_neighbours is None:
+            candidate_neighbours = AUTO_CANDIDATES if dataset.obs_dim <= AUTO_CANDIDATE_MAX_STATE_DIM else 0
         if candidate_neighbours < 0:
             raise ValueError(f"candidate_neighbours must be >= 0, got {candidate_neighbours}.")
         if kdtree_threads is not None:

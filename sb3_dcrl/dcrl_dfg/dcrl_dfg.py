@@ -84,7 +84,8 @@ class DCRL_DFG(OfflineAlgorithm):
         1.76x faster on ``hopper-medium-v5`` and 1.17x on the toy car task; on a machine whose cores are
         busy with other work it can be slower (docs/benchmarks.md), then pass ``False``
     :param candidate_neighbours: nearest dataset states kept per dataset state as candidates of the exact
-        search; they certify most near-data queries without a KD-tree search (0: trajectory window only)
+        search; they certify most near-data queries without a KD-tree search (0: trajectory window only;
+        ``None``: 32 for states of at most 17 dimensions, else 0, see :class:`DatasetConstraint`)
     :param neighbour_window: trajectory neighbours used as candidates when ``candidate_neighbours=0``
     :param stats_window_size: SB3 logging window
     :param tensorboard_log: tensorboard log folder
@@ -125,7 +126,7 @@ class DCRL_DFG(OfflineAlgorithm):
         nn_action_weight: float = 0.0,
         normalize_states: bool = True,
         prefetch: bool = True,
-        candidate_neighbours: int = 32,
+        candidate_neighbours: int | None = None,
         neighbour_window: int = 2,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
