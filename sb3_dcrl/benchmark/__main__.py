@@ -17,6 +17,7 @@ EXPERIMENTS: dict[str, str] = {
     "throughput": "sb3_dcrl.benchmark.throughput:cli",
     "dfi": "sb3_dcrl.benchmark.dfi:cli",
     "toycar-dff-gamma": "sb3_dcrl.benchmark.dff_gamma:cli",
+    "go1": "sb3_dcrl.benchmark.go1:cli",
 }
 
 
