@@ -82,9 +82,8 @@ def test_gait_frames(tmp_path: Path) -> None:
     errors = {}
     for backend in ("egl", "osmesa"):
         env = dict(os.environ, MUJOCO_GL=backend, PYTHONPATH=os.pathsep.join(sys.path))
-        result = subprocess.run(
-            [sys.executable, "-c", FRAMES_SCRIPT, str(tmp_path / "strip.png")], env=env, capture_output=True, text=True, timeout=120
-        )
+        command = [sys.executable, "-c", FRAMES_SCRIPT, str(tmp_path / "strip.png")]
+        result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
         if result.returncode == 0 and "framed" in result.stdout:
             return
         if "AssertionError" in result.stderr:

@@ -224,21 +224,21 @@ def gait_frames(policy: Any, path: Path, env_id: str = "Go1-v0", n_frames: int =
     step = 0
     try:
         while len(frames) < n_frames:
-            obs, _, terminated, truncated, info = env.step(policy.predict(obs, deterministic=True)[0])
+            obs, _, terminated, truncated, _ = env.step(policy.predict(obs, deterministic=True)[0])
             step += 1
             if step >= warmup and (step - warmup) % every == 0:
-                image = Image.fromarray(env.render())
+                image = Image.fromarray(np.asarray(env.render()))
                 ImageDraw.Draw(image).text((6, 4), f"t = {step * 0.02:.1f} s", fill=(0, 0, 0))
                 frames.append(np.asarray(image))
             if terminated or truncated:
                 if frames or terminated:
-                    frames.append(np.asarray(Image.fromarray(env.render())))
+                    frames.append(np.asarray(env.render()))
                 break
     finally:
         env.close()
     strip = Image.fromarray(np.concatenate(frames, axis=1))
     path.parent.mkdir(parents=True, exist_ok=True)
-    strip.save(path, optimize=True)
+    strip.quantize(colors=128).save(path, optimize=True)  # a palette keeps the strip small (< 300 KB)
     return path
 
 
@@ -267,7 +267,10 @@ def run(
     env_ids = tuple(GO1_ENV_IDS if env_ids is None else env_ids)
     data = episode_subset(load_dataset(dataset), max_transitions)
     print(f"training data: {data}" + (f" ({data.metadata['subset']})" if "subset" in data.metadata else ""))
-    paths = {m: train(m, data, dataset, steps, seed, out, progress_bar=progress_bar, max_transitions=max_transitions) for m in methods}
+    paths = {
+        m: train(m, data, dataset, steps, seed, out, progress_bar=progress_bar, max_transitions=max_transitions)
+        for m in methods
+    }
     env = gym.make("Go1-v0")
     policies: dict[str, Any] = {m: DCRL_DFG.load(p, env=env, device="cpu") for m, p in paths.items()}
     policies[CONTROLLER] = TrotController()
