@@ -18,6 +18,7 @@ EXPERIMENTS: dict[str, str] = {
     "dfi": "sb3_dcrl.benchmark.dfi:cli",
     "toycar-dff-gamma": "sb3_dcrl.benchmark.dff_gamma:cli",
     "scores": "sb3_dcrl.benchmark.scores:cli",
+    "go1": "sb3_dcrl.benchmark.go1:cli",
 }
 
 
