@@ -196,9 +196,26 @@ def run_dir(out: str | Path, config: ScoresConfig, label: str, algo: str, seed: 
     return Path(out) / "runs" / label / algo / config.budget / f"seed{seed}"
 
 
+def constructor_defaults(class_name: str) -> dict[str, Any]:
+    """The scalar default arguments of an in-package algorithm: a changed default makes stored runs stale."""
+    import inspect
+
+    from sb3_dcrl import DCRL_DFG, DCRL_DFI
+    from sb3_dcrl.benchmark.bc import BehaviorCloning
+
+    classes: dict[str, type] = {"DCRL_DFG": DCRL_DFG, "DCRL_DFI": DCRL_DFI, "BehaviorCloning": BehaviorCloning}
+    return {
+        name: p.default
+        for name, p in inspect.signature(classes[class_name]).parameters.items()
+        if isinstance(p.default, (bool, int, float, str)) and not name.startswith("_")
+    }
+
+
 def run_settings(config: ScoresConfig, info: DatasetInfo, algo: str, seed: int) -> dict[str, Any]:
-    """Everything that defines a run; a stored run with other settings is redone."""
+    """Everything that defines a run (for in-package algorithms their defaults too); a stored run with other
+    settings is redone."""
     spec = IN_PACKAGE_ALGORITHMS.get(algo) or peers.PEER_ALGORITHMS[algo]
+    defaults = constructor_defaults(spec["class"]) if algo in IN_PACKAGE_ALGORITHMS else {}
     return {
         "dataset": info.label,
         "dataset_spec": info.spec,
@@ -209,6 +226,7 @@ def run_settings(config: ScoresConfig, info: DatasetInfo, algo: str, seed: int) 
         "eval_every": config.eval_every,
         "eval_episodes": config.eval_episodes,
         "hyperparameters": {**spec["kwargs"], **config.algorithm_kwargs.get(algo, {})},
+        **({"defaults": defaults} if defaults else {}),
     }
 
 
