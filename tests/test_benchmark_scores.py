@@ -185,3 +185,11 @@ def test_nearest_neighbour_cost_against_dataset_size(pendulum_data, pendulum_env
     for row in rows:
         assert {"setup_seconds", "noise0.05_ms", "noise0.2_ms", "uniform_ms"} <= set(row)
         assert all(np.isfinite(v) and v >= 0 for v in row.values())
+
+
+def test_stored_settings_follow_the_in_package_defaults(monkeypatch):
+    """A changed default of DCRL_DFG changes the run settings, so a stored run is redone."""
+    defaults = bs.constructor_defaults("DCRL_DFG")
+    assert defaults["dff_gamma"] == 0.5 and defaults["dff_target_noise"] is False
+    assert "dataset" not in defaults and "policy" not in defaults  # no non-scalar defaults
+    assert bs.constructor_defaults("BehaviorCloning")  # BC's defaults are recorded too
