@@ -179,3 +179,45 @@ def test_dff_next_action_is_the_deterministic_target_policy_unless_asked(
     else:
         th.testing.assert_close(dff_next, deterministic)
     model.learn(20)  # both paths train
+
+
+def test_target_members_in_one_pass_equal_separate_passes(pendulum_data, pendulum_env) -> None:
+    """The fused target pass gives the Q members the TD3 action and the DFF members pi_target(s')."""
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
+    obs = th.as_tensor(pendulum_data.observations[:64])
+    _, q_next, dff_next = model._policy_and_target_actions(obs, obs)
+    fused = model._target_values(obs, q_next, dff_next)
+    n_q = model.critic.n_critics
+    with th.no_grad():
+        q_alone = model.critic_target.all_values(obs, q_next, slice(0, n_q))
+        f_alone = model.critic_target.all_values(obs, dff_next, slice(n_q, None))
+    th.testing.assert_close(fused[:, :n_q], q_alone)
+    th.testing.assert_close(fused[:, n_q:], f_alone)
+    # Per-member actions must match the member selection.
+    with pytest.raises(ValueError, match="per-member input"):
+        model.critic.all_values(obs, th.stack([q_next, q_next]), slice(None))
+
+
+def test_actor_step_leaves_the_critic_gradients_alone(pendulum_data, pendulum_env) -> None:
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
+    model.learn(4)
+    model.critic.optimizer.zero_grad()
+    batch = model.replay_buffer.sample(32)
+    model._actor_step(batch, model.constraint, th.zeros(32, dtype=th.long))
+    assert all(p.grad is None for p in model.critic.parameters())
+    assert all(p.grad is not None for p in model.actor.parameters() if p.requires_grad)
+
+
+def test_fused_adam_is_a_default_that_is_not_saved(tmp_path, pendulum_data, pendulum_env) -> None:
+    from sb3_dcrl.common.policies import _fused_adam_on_cpu
+
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
+    assert model.critic.optimizer.defaults.get("fused") is (True if _fused_adam_on_cpu() else None)
+    assert model.policy._get_constructor_parameters()["optimizer_kwargs"] is None
+    model.save(tmp_path / "m")
+    loaded = DCRL_DFG.load(tmp_path / "m", env=pendulum_env)
+    assert loaded.critic.optimizer.defaults.get("fused") == model.critic.optimizer.defaults.get("fused")
+    # A user's own optimizer arguments are used and saved as given.
+    own = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs={"optimizer_kwargs": {"eps": 1e-5}})
+    assert not own.critic.optimizer.defaults.get("fused")
+    assert own.policy._get_constructor_parameters()["optimizer_kwargs"] == {"eps": 1e-5}

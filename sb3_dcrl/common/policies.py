@@ -83,12 +83,19 @@ class EnsembleMLP(nn.Module):
         self.activation = activation_fn()
 
     def forward(self, x: th.Tensor, members: slice = slice(None)) -> th.Tensor:
-        """``x``: ``(B, in)`` -> ``(B, n)`` for the ``n`` members selected by the slice ``members``.
+        """``x`` -> ``(B, n)`` for the ``n`` members selected by the slice ``members``.
 
+        ``x`` is ``(B, in)``, one input for every member, or ``(n, B, in)``, an input per selected
+        member (one batched pass where members must see different inputs, e.g. different actions).
         Selecting members slices the stacked weights (a view): unselected members cost nothing.
         """
         n = len(range(*members.indices(self.n_members)))
-        h = x.unsqueeze(0).expand(n, *x.shape)
+        if x.dim() == 3:
+            if x.shape[0] != n:
+                raise ValueError(f"per-member input has {x.shape[0]} members, the selection has {n}.")
+            h = x
+        else:
+            h = x.unsqueeze(0).expand(n, *x.shape)
         for i, layer in enumerate(self.layers):
             h = layer(h, members)
             if i < len(self.layers) - 1:
@@ -139,9 +146,16 @@ class DCRLCritic(BaseModel):
         self.ensemble = EnsembleMLP(n_critics + n_feasibility, features_dim + action_dim, net_arch, activation_fn)
 
     def all_values(self, obs: th.Tensor, actions: th.Tensor, members: slice = slice(None)) -> th.Tensor:
-        """Members at ``(obs, actions)``: ``(B, n_critics + n_feasibility)``, or the columns ``members``."""
+        """Members at ``(obs, actions)``: ``(B, n_critics + n_feasibility)``, or the columns ``members``.
+
+        ``actions`` is ``(B, action_dim)``, or ``(n, B, action_dim)`` to give each of the ``n`` selected
+        members its own actions at the same observations, in one batched pass.
+        """
         with th.set_grad_enabled(not self.share_features_extractor):
             features = self.extract_features(obs, self.features_extractor)
+        if actions.dim() == 3:
+            features = features.unsqueeze(0).expand(actions.shape[0], *features.shape)
+            return self.ensemble(th.cat([features, actions], dim=2), members)
         return self.ensemble(th.cat([features, actions], dim=1), members)
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
@@ -186,6 +200,12 @@ class DCRLPolicy(TD3Policy):
         n_feasibility: int = 2,
     ) -> None:
         self.n_feasibility = n_feasibility
+        # What the user passed is what is saved; the fused Adam default is decided here, per torch build.
+        self._user_optimizer_kwargs = optimizer_kwargs
+        if optimizer_kwargs is None and optimizer_class in (th.optim.Adam, th.optim.AdamW) and _fused_adam_on_cpu():
+            # One kernel for all parameters: 4x faster than the per-tensor loop on the critic ensemble
+            # (1.19 -> 0.30 ms a step on the 2-core machine, batch 256, 256x256 members).
+            optimizer_kwargs = {"fused": True}
         super().__init__(
             observation_space,
             action_space,
@@ -209,6 +229,8 @@ class DCRLPolicy(TD3Policy):
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data["n_feasibility"] = self.n_feasibility
+        # Not the fused default: a model saved here must load on a torch build without fused CPU Adam.
+        data["optimizer_kwargs"] = self._user_optimizer_kwargs
         return data
 
     def set_observation_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
@@ -224,6 +246,15 @@ class DCRLPolicy(TD3Policy):
         """A ``(n, obs_dim)`` float tensor on the policy's device from an array of observations."""
         obs = th.as_tensor(np.asarray(observation, dtype=np.float32), device=self.device)
         return obs.reshape(-1, *self.observation_space.shape)  # type: ignore[misc]
+
+
+def _fused_adam_on_cpu() -> bool:
+    """Whether this torch build has the fused Adam kernel for CPU tensors (torch >= 2.4)."""
+    try:
+        from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
+    except ImportError:  # pragma: no cover - older torch
+        return False
+    return "cpu" in _get_fused_kernels_supported_devices()
 
 
 # SB3 looks up policies by alias on each algorithm; both algorithms use this one.

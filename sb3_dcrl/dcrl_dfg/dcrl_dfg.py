@@ -26,7 +26,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import polyak_update
 
 from sb3_dcrl.common.buffers import DatasetConstraintSamples
-from sb3_dcrl.common.constraint import CandidateQuery, CostKind, DatasetConstraint, set_kdtree_threads
+from sb3_dcrl.common.constraint import CandidateQuery, CostKind, DatasetConstraint, SearchKind, set_kdtree_threads
 from sb3_dcrl.common.feasibility import dff_loss, reachability_target
 from sb3_dcrl.common.offline import DatasetSpec, OfflineAlgorithm
 from sb3_dcrl.common.policies import DCRLPolicy
@@ -90,6 +90,8 @@ class DCRL_DFG(OfflineAlgorithm):
         search; they certify most near-data queries without a KD-tree search (0: trajectory window only;
         ``None``: 32 for states of at most 17 dimensions, else 0, see :class:`DatasetConstraint`)
     :param neighbour_window: trajectory neighbours used as candidates when ``candidate_neighbours=0``
+    :param search: exact search of the uncertified queries: ``"kdtree"``, ``"brute"`` (a certified full
+        scan, faster for keys of many dimensions such as Go1's 59) or ``"auto"`` (see :class:`DatasetConstraint`)
     :param stats_window_size: SB3 logging window
     :param tensorboard_log: tensorboard log folder
     :param policy_kwargs: extra arguments of the policy (e.g. ``net_arch``)
@@ -131,6 +133,7 @@ class DCRL_DFG(OfflineAlgorithm):
         prefetch: bool = True,
         candidate_neighbours: int | None = None,
         neighbour_window: int = 2,
+        search: SearchKind = "auto",
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -169,6 +172,7 @@ class DCRL_DFG(OfflineAlgorithm):
         self.prefetch = prefetch
         self.candidate_neighbours = candidate_neighbours
         self.neighbour_window = neighbour_window
+        self.search = search
         self._executor: ThreadPoolExecutor | None = None
         self._pending: _PreparedBatch | None = None
         self.reset_nn_timing()
@@ -203,6 +207,8 @@ class DCRL_DFG(OfflineAlgorithm):
             "d_max": self.d_max,
             "candidate_neighbours": self.candidate_neighbours,
             "neighbour_window": self.neighbour_window,
+            # getattr: models saved before the option existed load with the default
+            "search": getattr(self, "search", "auto"),
         }
 
     def _on_dataset_attached(self, constraint: DatasetConstraint) -> None:
@@ -254,15 +260,15 @@ class DCRL_DFG(OfflineAlgorithm):
             noisy = (target_actions + noise).clamp_(-1.0, 1.0)
             return policy_actions, noisy, noisy if self.dff_target_noise else target_actions
 
-    def _target_feasibility(
-        self, next_obs: th.Tensor, next_actions: th.Tensor, dff_next_actions: th.Tensor, target_values: th.Tensor
-    ) -> th.Tensor:
-        """Target DFFs ``F_j_target(s', a')`` at the DFF's next action (reusing ``target_values`` when it is the TD3 one)."""
-        n_q = self.critic.n_critics
-        if dff_next_actions is next_actions:
-            return target_values[:, n_q:]
+    def _target_values(self, next_obs: th.Tensor, next_actions: th.Tensor, dff_next_actions: th.Tensor) -> th.Tensor:
+        """All target members at ``s'``: the Q targets at the TD3 target action, the DFF targets
+        ``F_j_target(s', a')`` at the DFF's next action, in one batched pass, ``(B, n_critics + n_feasibility)``."""
+        critic = self.critic_target
         with th.no_grad():
-            return self.critic_target.all_values(next_obs, dff_next_actions, slice(n_q, None))
+            if dff_next_actions is next_actions:
+                return critic.all_values(next_obs, next_actions)
+            per_member = [next_actions] * critic.n_critics + [dff_next_actions] * critic.n_feasibility
+            return critic.all_values(next_obs, th.stack(per_member))
 
     def _prepare(self, batch: DatasetConstraintSamples) -> _PreparedBatch:
         """Policy and target actions of a batch, and its exact distance queries (in a worker if prefetching)."""
@@ -351,12 +357,10 @@ class DCRL_DFG(OfflineAlgorithm):
             cost = constraint.cost_from_distance(th.zeros_like(batch.rewards), self.epsilon_, self.cost_kind)
             next_cost = constraint.cost_from_distance(d_next[:, None], self.epsilon_, self.cost_kind)
             policy_cost = constraint.cost_from_distance(d_policy[:, None], self.epsilon_, self.cost_kind)
-            target_values = self.critic_target.all_values(batch.next_observations, prepared.next_actions)
+            target_values = self._target_values(batch.next_observations, prepared.next_actions, prepared.dff_next_actions)
             next_q = target_values[:, :n_q].min(dim=1, keepdim=True).values
             target_q = batch.rewards + (1.0 - batch.dones) * self.gamma * next_q
-            next_f = self._target_feasibility(
-                batch.next_observations, prepared.next_actions, prepared.dff_next_actions, target_values
-            )
+            next_f = target_values[:, n_q:]
             target_f = reachability_target(cost, next_cost, next_f, batch.dones, self.dff_gamma)
 
         # The fused ensemble on the dataset pairs (all members), and its DFF members on the policy's pairs.
@@ -414,7 +418,8 @@ class DCRL_DFG(OfflineAlgorithm):
             actor_loss = actor_loss + self.nn_action_weight * nn_term
             self._record("train/nn_action_loss", nn_term.item())
         self.actor.optimizer.zero_grad()
-        actor_loss.backward()
+        # Gradients for the actor only: the critic's would be thrown away (it zeroes them before its step).
+        actor_loss.backward(inputs=list(self.actor.parameters()))
         self.actor.optimizer.step()
         mean_f = f_max.mean().item()
         if self.lambda_lr > 0.0:

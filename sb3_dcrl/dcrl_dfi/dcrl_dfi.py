@@ -343,8 +343,8 @@ class DCRL_DFI(DCRL_DFG):
         dff_next = next_actions if self.dff_target_noise else batch["dff_next_actions"]
 
         with th.no_grad():
-            target_values = self.critic_target.all_values(next_obs, next_actions)
-            next_f = self._target_feasibility(next_obs, next_actions, dff_next, target_values)
+            target_values = self._target_values(next_obs, next_actions, dff_next)
+            next_f = target_values[:, n_q:]
             next_q = target_values[:, :n_q].min(dim=1, keepdim=True).values
             target_q = rewards + (1.0 - dones) * self.gamma * next_q
             targets, policy_costs = [], []
@@ -420,7 +420,7 @@ class DCRL_DFI(DCRL_DFG):
         )
         actor_loss = per_state.mean()
         self.actor.optimizer.zero_grad()
-        actor_loss.backward()
+        actor_loss.backward(inputs=list(self.actor.parameters()))  # the critic's gradients would be discarded
         self.actor.optimizer.step()
         id_mask = regions == IN_DISTRIBUTION
         if self.lambda_lr > 0.0 and bool(id_mask.any()):
