@@ -34,10 +34,11 @@ def brute_force(constraint: DatasetConstraint, data: OfflineDataset, obs: np.nda
     return dist.min(1), dist
 
 
+@pytest.mark.parametrize("search", ["kdtree", "brute"])
 @pytest.mark.parametrize("beta", [0.5, 2.0, 5.0])
-def test_distance_matches_brute_force(beta: float) -> None:
+def test_distance_matches_brute_force(beta: float, search: str) -> None:
     data = trajectory_dataset()
-    constraint = DatasetConstraint(data, beta=beta)
+    constraint = DatasetConstraint(data, beta=beta, search=search)  # type: ignore[arg-type]
     rng = np.random.default_rng(1)
     idx = rng.integers(0, len(data), 300)
     obs = data.observations[idx] + rng.normal(0, 0.05, (300, data.obs_dim)).astype(np.float32)
@@ -80,12 +81,24 @@ def test_cost_signs_and_forms(kind: str) -> None:
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.05, 0.5, 2.0])
-@pytest.mark.parametrize(("neighbours", "window"), [(0, 0), (0, 2), (1, 0), (8, 0), (64, 0)])
-def test_distance_at_indices_is_exact(noise: float, neighbours: int, window: int) -> None:
+@pytest.mark.parametrize(
+    ("neighbours", "window", "search"),
+    [
+        *[(0, 0, "kdtree"), (0, 2, "kdtree"), (1, 0, "kdtree"), (8, 0, "kdtree"), (64, 0, "kdtree")],
+        *[(0, 2, "brute"), (8, 0, "brute")],
+    ],
+)
+def test_distance_at_indices_is_exact(noise: float, neighbours: int, window: int, search: str) -> None:
     """The bound-pruned training path equals brute force, for actions near and far from the data,
-    with trajectory windows and with candidate lists of several sizes."""
+    with trajectory windows and with candidate lists of several sizes, with either search."""
     data = trajectory_dataset(duplicates=300)
-    constraint = DatasetConstraint(data, beta=2.0, candidate_neighbours=neighbours, neighbour_window=window)
+    constraint = DatasetConstraint(
+        data,
+        beta=2.0,
+        candidate_neighbours=neighbours,
+        neighbour_window=window,
+        search=search,  # type: ignore[arg-type]
+    )
     rng = np.random.default_rng(3)
     idx = rng.integers(0, len(data), 256)
     actions = np.clip(data.actions[idx] + rng.normal(0, noise, (256, 2)), -1, 1).astype(np.float32)
@@ -111,9 +124,10 @@ def test_action_space_rescaling() -> None:
     )
 
 
-def test_epsilon_calibration_is_leave_one_out_percentile() -> None:
+@pytest.mark.parametrize("search", ["kdtree", "brute"])
+def test_epsilon_calibration_is_leave_one_out_percentile(search: str) -> None:
     data = trajectory_dataset(n=800, duplicates=50)
-    constraint = DatasetConstraint(data, epsilon_percentile=75.0)
+    constraint = DatasetConstraint(data, epsilon_percentile=75.0, search=search)  # type: ignore[arg-type]
     _, all_dist = brute_force(constraint, data, data.observations, data.actions)
     np.fill_diagonal(all_dist, np.inf)  # leave one out: a duplicate elsewhere still counts at 0
     expected = np.percentile(all_dist.min(1), 75.0)

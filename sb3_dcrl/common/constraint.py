@@ -27,6 +27,7 @@ import torch as th
 from gymnasium import spaces
 from pykdtree.kdtree import KDTree
 
+from sb3_dcrl.common.search import BruteForceIndex
 from sb3_dcrl.datasets.offline import OfflineDataset
 
 CostKind = Literal["value", "binary"]
@@ -37,6 +38,11 @@ STD_FLOOR = 1e-3
 AUTO_CANDIDATES = 32
 #: ... for states of at most this many dimensions (HalfCheetah and Walker2d have 17; Go1 47, Ant 105)
 AUTO_CANDIDATE_MAX_STATE_DIM = 17
+#: ``search="auto"`` scans all keys (:class:`~sb3_dcrl.common.search.BruteForceIndex`) for keys of more
+#: than this many dimensions, and uses the KD-tree below (see docs/constraint.md for the measurement)
+AUTO_BRUTE_FORCE_MIN_KEY_DIM = 40
+
+SearchKind = Literal["auto", "kdtree", "brute"]
 
 
 def set_kdtree_threads(n_threads: int) -> bool:
@@ -108,6 +114,10 @@ class DatasetConstraint:
     :param calibration_samples: number of dataset keys used for the epsilon calibration
     :param seed: seed of the calibration's subsample
     :param leafsize: leaf size of the KD-tree
+    :param search: the exact search of :meth:`query` and of the uncertified training queries: ``"kdtree"``
+        (pykdtree), ``"brute"`` (a certified full scan by matrix products, faster for keys of many
+        dimensions, :class:`~sb3_dcrl.common.search.BruteForceIndex`) or ``"auto"`` (``"brute"`` above
+        :data:`AUTO_BRUTE_FORCE_MIN_KEY_DIM` key dimensions); both are exact
     :param kdtree_threads: OpenMP threads of pykdtree's queries (a process-wide setting, see
         :func:`set_kdtree_threads`); 1 by default, measured fastest for training batches; ``None``
         leaves it as it is
@@ -127,6 +137,7 @@ class DatasetConstraint:
         calibration_samples: int = 5_000,
         seed: int | None = 0,
         leafsize: int = 16,
+        search: SearchKind = "auto",
         kdtree_threads: int | None = 1,
     ) -> None:
         if not beta > 0:
@@ -141,6 +152,8 @@ class DatasetConstraint:
             candidate_neighbours = AUTO_CANDIDATES if dataset.obs_dim <= AUTO_CANDIDATE_MAX_STATE_DIM else 0
         if candidate_neighbours < 0:
             raise ValueError(f"candidate_neighbours must be >= 0, got {candidate_neighbours}.")
+        if search not in ("auto", "kdtree", "brute"):
+            raise ValueError(f"search must be 'auto', 'kdtree' or 'brute', got {search!r}.")
         if kdtree_threads is not None:
             set_kdtree_threads(kdtree_threads)
         self.beta = float(beta)
@@ -165,7 +178,14 @@ class DatasetConstraint:
         self.scaled_actions = self.scale_actions(dataset.actions)
         #: dataset keys ``[beta * s_hat, a]``, ``(N, obs_dim + action_dim)``: the one copy of the data
         self.dataset_keys = np.ascontiguousarray(self._keys_scaled(dataset.observations, self.scaled_actions))
-        self.tree = KDTree(self.dataset_keys, leafsize=leafsize)
+        if search == "auto":
+            search = "brute" if self.obs_dim + self.action_dim > AUTO_BRUTE_FORCE_MIN_KEY_DIM else "kdtree"
+        #: the search in use, ``"kdtree"`` or ``"brute"``
+        self.search: SearchKind = search
+        #: the exact nearest-neighbour index over :attr:`dataset_keys` (same ``query`` call either way)
+        self.tree: KDTree | BruteForceIndex = (
+            KDTree(self.dataset_keys, leafsize=leafsize) if search == "kdtree" else BruteForceIndex(self.dataset_keys)
+        )
         self.epsilon_percentile = float(epsilon_percentile)
         self.epsilon = float(epsilon) if epsilon is not None else self.calibrate_epsilon(calibration_samples, seed)
         self.d_max = self.epsilon + float(2.0 * np.sqrt(self.action_dim)) if d_max is None else float(d_max)
@@ -203,7 +223,7 @@ class DatasetConstraint:
         start = time.perf_counter()
         n, k = len(self.dataset_keys), self.candidate_neighbours
         states = np.ascontiguousarray(self.dataset_keys[:, : self.obs_dim])
-        state_tree = KDTree(states, leafsize=leafsize)
+        state_tree = KDTree(states, leafsize=leafsize) if self.search == "kdtree" else BruteForceIndex(states)
         index = np.empty((n, k), dtype=np.int32)
         radius = np.empty(n, dtype=np.float32)
         chunks = range(0, n, chunk)

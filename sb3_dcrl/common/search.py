@@ -1,0 +1,115 @@
+"""Exact brute-force nearest-neighbour search for keys of many dimensions, with the KD-tree's interface.
+
+A KD-tree prunes well in the 14-23 dimensions of the locomotion keys, but for the 59 of Go1's
+(47 state + 12 action) its search visits most of the tree: measured on a Go1 dataset, 3.5 s for 256
+queries, against 0.54 s for a plain ``torch.cdist`` over all keys. :class:`BruteForceIndex` scans
+every key with matrix products (BLAS speed) and stays **exact**:
+
+- the squared distances ``|q|^2 + |x|^2 - 2 q.x`` from a float32 matrix product carry a rounding
+  error, bounded per pair by ``err = c * (|q|^2 + |x|^2)`` with ``c = 2 (D + 4) 2^-24`` (D the key
+  dimension; the usual bound of a D-term float32 dot product, doubled);
+- per query the ``k + extra`` keys of smallest ``|x|^2 - 2 q.x`` are kept and their distances
+  recomputed from the differences ``q - x`` (the reference computation);
+- the answer is **certified** when its k-th distance squared is at most the smallest approximate
+  squared distance of the keys left out less the largest error: none of them can be closer. The few
+  queries without a certificate are scanned again from the differences, chunk by chunk, which is the
+  definition of the nearest key.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch as th
+
+#: float32 unit round-off
+_UNIT_ROUNDOFF = 2.0**-24
+
+
+class BruteForceIndex:
+    """Exact k-nearest neighbours of query points among ``data`` (``(N, D)`` float32) by a full scan.
+
+    Same call as pykdtree's ``KDTree.query``: distances and indices, ``(m,)`` for ``k = 1`` and
+    ``(m, k)`` otherwise; with ``distance_upper_bound`` a neighbour farther than the bound is
+    reported as distance ``inf`` and index ``N``.
+
+    :param data: the points to search, ``(N, D)``; kept as a view when already float32 and contiguous
+    :param chunk_size: data points per matrix product (memory ``m * chunk_size`` floats per query batch)
+    :param extra_candidates: candidates kept beyond ``k`` per query before certification
+    """
+
+    def __init__(self, data: np.ndarray, chunk_size: int = 16_384, extra_candidates: int = 8) -> None:
+        data = np.ascontiguousarray(data, dtype=np.float32)
+        if data.ndim != 2 or len(data) == 0:
+            raise ValueError(f"data must be a non-empty (N, D) array, got shape {data.shape}.")
+        self.data_pts = data
+        self.n, self.dim = data.shape
+        self.chunk_size = int(chunk_size)
+        self.extra_candidates = int(extra_candidates)
+        self._data_t = th.from_numpy(data)
+        self._sq_norms = (self._data_t.double() ** 2).sum(dim=1).float()
+        self._max_sq_norm = float(self._sq_norms.max())
+        self._error_coef = 2.0 * (self.dim + 4) * _UNIT_ROUNDOFF
+        #: queries whose fast answer had no certificate and were scanned again (a counter)
+        self.rescanned_count = 0
+
+    def query(
+        self, query_pts: np.ndarray, k: int = 1, distance_upper_bound: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Exact ``k`` nearest data points of each query: ``(distances, indices)`` (see the class)."""
+        queries = th.from_numpy(np.ascontiguousarray(query_pts, dtype=np.float32).reshape(-1, self.dim))
+        if not 1 <= k <= self.n:
+            raise ValueError(f"k must be in [1, {self.n}], got {k}.")
+        with th.no_grad():
+            sq_dist, index = self._certified_knn(queries, k)
+        dist = sq_dist.sqrt().numpy().astype(np.float32)
+        idx = index.numpy().astype(np.int64)
+        if distance_upper_bound is not None:
+            outside = dist > distance_upper_bound
+            dist[outside] = np.inf
+            idx[outside] = self.n
+        return (dist[:, 0], idx[:, 0]) if k == 1 else (dist, idx)
+
+    def _certified_knn(self, queries: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor]:
+        m = len(queries)
+        keep = min(self.n, k + self.extra_candidates)
+        q_sq = (queries.double() ** 2).sum(dim=1).float()
+        # Ranking by |x|^2 - 2 q.x (|q|^2 is the same for a whole row): one matrix product per chunk.
+        best_rank = th.full((m, keep), np.inf)
+        best_index = th.zeros((m, keep), dtype=th.long)
+        for lo in range(0, self.n, self.chunk_size):
+            chunk = self._data_t[lo : lo + self.chunk_size]
+            rank = th.addmm(self._sq_norms[None, lo : lo + self.chunk_size], queries, chunk.T, alpha=-2.0)
+            values, where = th.topk(rank, min(keep, len(chunk)), dim=1, largest=False)
+            merged_values = th.cat([best_rank, values], dim=1)
+            merged_index = th.cat([best_index, where + lo], dim=1)
+            best_rank, order = th.topk(merged_values, keep, dim=1, largest=False)
+            best_index = merged_index.gather(1, order)
+        # Distances of the candidates from the differences, the reference computation.
+        exact = ((self._data_t[best_index] - queries[:, None, :]) ** 2).sum(dim=2)
+        exact_sorted, order = exact.sort(dim=1)
+        index_sorted = best_index.gather(1, order)
+        sq_dist, index = exact_sorted[:, :k].clone(), index_sorted[:, :k].clone()
+        if keep < self.n:
+            # A key left out ranks at least the last kept one; its squared distance is at least that
+            # rank plus |q|^2, less the rounding error of the product, bounded with the largest |x|^2.
+            error = self._error_coef * (q_sq + self._max_sq_norm)
+            certified = sq_dist[:, -1] <= best_rank[:, -1] + q_sq - error
+            rescan = th.nonzero(~certified)[:, 0]
+            if len(rescan) > 0:
+                self.rescanned_count += len(rescan)
+                sq_dist[rescan], index[rescan] = self._full_scan(queries[rescan], k)
+        return sq_dist, index
+
+    def _full_scan(self, queries: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor]:
+        """k nearest by the differences to every data point, in chunks (the definition; slow)."""
+        best = th.full((len(queries), k), np.inf)
+        best_index = th.zeros((len(queries), k), dtype=th.long)
+        step = max(1, self.chunk_size // 16)
+        for lo in range(0, self.n, step):
+            chunk = self._data_t[lo : lo + step]
+            sq = ((chunk[None, :, :] - queries[:, None, :]) ** 2).sum(dim=2)
+            merged = th.cat([best, sq], dim=1)
+            merged_index = th.cat([best_index, th.arange(lo, lo + len(chunk)).expand(len(queries), -1)], dim=1)
+            best, order = th.topk(merged, k, dim=1, largest=False)
+            best_index = merged_index.gather(1, order)
+        return best, best_index

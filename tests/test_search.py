@@ -1,0 +1,77 @@
+"""The certified brute-force search against the definition (float64 distances to every point)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sb3_dcrl.common.constraint import AUTO_BRUTE_FORCE_MIN_KEY_DIM, DatasetConstraint
+from sb3_dcrl.common.search import BruteForceIndex
+from sb3_dcrl.datasets import OfflineDataset
+
+
+def reference(data: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    return np.sqrt(((queries[:, None, :].astype(np.float64) - data[None].astype(np.float64)) ** 2).sum(-1))
+
+
+@pytest.mark.parametrize("dim", [3, 59, 113])
+@pytest.mark.parametrize("k", [1, 2, 5])
+def test_knn_matches_the_definition(dim: int, k: int) -> None:
+    rng = np.random.default_rng(dim + k)
+    # Trajectory-like data (consecutive points close) with duplicates, scaled like keys.
+    data = np.cumsum(rng.normal(0, 0.3, (3000, dim)), axis=0).astype(np.float32)
+    data[-100:] = data[rng.integers(0, 2900, 100)]
+    queries = (data[rng.integers(0, 3000, 200)] + rng.normal(0, 0.5, (200, dim))).astype(np.float32)
+    index = BruteForceIndex(data, chunk_size=700)  # several chunks, one of them short
+    dist, idx = index.query(queries, k=k)
+    all_dist = reference(data, queries)
+    expected = np.sort(all_dist, axis=1)[:, :k]
+    got_dist = dist.reshape(200, k)
+    np.testing.assert_allclose(got_dist, expected, rtol=1e-5, atol=1e-5)
+    # The indices are at those distances (ties between duplicates allowed).
+    np.testing.assert_allclose(np.take_along_axis(all_dist, idx.reshape(200, k), axis=1), expected, rtol=1e-5, atol=1e-5)
+    assert dist.shape == ((200,) if k == 1 else (200, k))
+
+
+def test_near_ties_are_rescanned_and_stay_exact() -> None:
+    """Points all at about the same distance: the matrix-product bounds cannot tell them apart, so the
+    answer has no certificate and the query is scanned again from the differences."""
+    rng = np.random.default_rng(0)
+    directions = rng.normal(size=(5000, 40))
+    radii = 30.0 + rng.uniform(0, 1e-5, 5000)
+    data = (directions / np.linalg.norm(directions, axis=1, keepdims=True) * radii[:, None]).astype(np.float32)
+    queries = np.zeros((4, 40), dtype=np.float32)
+    index = BruteForceIndex(data, extra_candidates=0)
+    dist, idx = index.query(queries, k=1)
+    assert index.rescanned_count > 0
+    all_dist = reference(data, queries)
+    np.testing.assert_allclose(dist, all_dist.min(1), rtol=1e-6)
+    np.testing.assert_allclose(all_dist[np.arange(4), idx], all_dist.min(1), rtol=1e-6)
+
+
+def test_upper_bound_reports_missing_neighbours_like_pykdtree() -> None:
+    data = np.array([[0.0, 0.0], [3.0, 0.0]], dtype=np.float32)
+    index = BruteForceIndex(data)
+    dist, idx = index.query(np.array([[1.0, 0.0], [2.5, 0.0], [10.0, 0.0]], dtype=np.float32), distance_upper_bound=1.5)
+    np.testing.assert_allclose(dist[:2], [1.0, 0.5])
+    assert np.isinf(dist[2]) and idx[2] == len(data)
+    np.testing.assert_array_equal(idx[:2], [0, 1])
+    with pytest.raises(ValueError, match="k must be"):
+        index.query(data, k=3)
+    with pytest.raises(ValueError, match="non-empty"):
+        BruteForceIndex(np.zeros((0, 2), dtype=np.float32))
+
+
+def test_auto_search_follows_the_key_dimension() -> None:
+    rng = np.random.default_rng(0)
+
+    def dataset(obs_dim: int) -> OfflineDataset:
+        obs = rng.normal(size=(200, obs_dim)).astype(np.float32)
+        act = rng.uniform(-1, 1, (200, 2)).astype(np.float32)
+        return OfflineDataset(obs, act, np.zeros(200), obs, np.zeros(200, bool), np.zeros(200, bool))
+
+    assert DatasetConstraint(dataset(AUTO_BRUTE_FORCE_MIN_KEY_DIM - 2)).search == "kdtree"
+    assert DatasetConstraint(dataset(AUTO_BRUTE_FORCE_MIN_KEY_DIM - 1)).search == "brute"
+    assert DatasetConstraint(dataset(AUTO_BRUTE_FORCE_MIN_KEY_DIM - 1), search="kdtree").search == "kdtree"
+    with pytest.raises(ValueError, match="search must be"):
+        DatasetConstraint(dataset(3), search="faiss")  # type: ignore[arg-type]
