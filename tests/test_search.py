@@ -75,3 +75,31 @@ def test_auto_search_follows_the_key_dimension() -> None:
     assert DatasetConstraint(dataset(AUTO_BRUTE_FORCE_MIN_KEY_DIM - 1), search="kdtree").search == "kdtree"
     with pytest.raises(ValueError, match="search must be"):
         DatasetConstraint(dataset(3), search="faiss")  # type: ignore[arg-type]
+
+
+def test_auto_candidate_lists_with_the_full_scan_and_their_exactness(monkeypatch) -> None:
+    """High-dimensional states get candidate lists when the search is the full scan and the dataset is
+    small enough to afford its N^2 build; the lists' certificates keep the training path exact."""
+    import torch as th
+
+    from sb3_dcrl.common import constraint as constraint_module
+
+    rng = np.random.default_rng(1)
+    n, obs_dim = 9000, 45  # more than one chunk of the list build (4096 states)
+    obs = np.cumsum(rng.normal(0, 0.1, (n, obs_dim)), axis=0).astype(np.float32)
+    act = np.tanh(np.cumsum(rng.normal(0, 0.3, (n, 12)), axis=0)).astype(np.float32)
+    data = OfflineDataset(obs, act, np.zeros(n), obs, np.zeros(n, bool), np.zeros(n, bool))
+    constraint = DatasetConstraint(data, beta=0.5)
+    assert constraint.search == "brute" and constraint.candidate_neighbours == 32
+    assert DatasetConstraint(data, search="kdtree").candidate_neighbours == 0
+    monkeypatch.setattr(constraint_module, "AUTO_CANDIDATE_MAX_BRUTE_BUILD", n - 1)
+    assert DatasetConstraint(data).candidate_neighbours == 0
+
+    idx = rng.integers(0, n, 128)
+    for noise in (0.0, 0.1, 1.0):
+        actions = np.clip(act[idx] + rng.normal(0, noise, (128, 12)), -1, 1).astype(np.float32)
+        dist, _ = constraint.distance_at_indices(th.as_tensor(idx), th.as_tensor(actions))
+        keys = constraint.keys(obs[idx], actions)
+        expected = reference(constraint.dataset_keys, keys).min(1)
+        np.testing.assert_allclose(dist.numpy(), expected, rtol=1e-5, atol=1e-5)
+    assert constraint.certified_count > 0

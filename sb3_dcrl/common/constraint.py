@@ -3,7 +3,8 @@
 Key of a pair: ``k(s, a) = [beta * s_hat, a]`` with ``s_hat`` the state normalised by the dataset
 mean and std (std floored at 1e-3) and ``a`` the action in SB3's ``[-1, 1]`` box. The
 point-to-set distance ``d(s, a) = min_i ||k(s, a) - k_i||_2`` over the dataset keys is computed
-**exactly** with a KD-tree (pykdtree). The cost is ``h = min(d, d_max) - epsilon`` (value form)
+**exactly** with a KD-tree (pykdtree), or for keys of many dimensions with a certified full scan by
+matrix products (:mod:`sb3_dcrl.common.search`). The cost is ``h = min(d, d_max) - epsilon`` (value form)
 or ``h = 1[d > epsilon]`` (binary form): ``h > 0`` is a violation (out of distribution).
 
 The training step queries pairs whose state is a dataset state ``s_i`` (the batch states and,
@@ -38,6 +39,9 @@ STD_FLOOR = 1e-3
 AUTO_CANDIDATES = 32
 #: ... for states of at most this many dimensions (HalfCheetah and Walker2d have 17; Go1 47, Ant 105)
 AUTO_CANDIDATE_MAX_STATE_DIM = 17
+#: ... and, with the brute-force search, for datasets of at most this many pairs whatever their state
+#: dimension (the K-NN build is then a full scan, ``N^2`` work: 4.1 s for 19,669 Go1 states)
+AUTO_CANDIDATE_MAX_BRUTE_BUILD = 100_000
 #: ``search="auto"`` scans all keys (:class:`~sb3_dcrl.common.search.BruteForceIndex`) for keys of more
 #: than this many dimensions, and uses the KD-tree below (see docs/constraint.md for the measurement)
 AUTO_BRUTE_FORCE_MIN_KEY_DIM = 40
@@ -106,9 +110,10 @@ class DatasetConstraint:
         without a KD-tree search (``K * 4`` bytes per dataset pair, built once at construction by one
         K-NN query per dataset state). 0 falls back to the trajectory window ``neighbour_window``, which
         certifies nothing. ``None`` (default): 32 for states of at most
-        :data:`AUTO_CANDIDATE_MAX_STATE_DIM` dimensions, else 0 — the K-NN build degrades towards brute
-        force in high dimension (measured: 22 s for Hopper's 860k 11-dim states, but 225 s for just
-        2000 of Go1's 47-dim states)
+        :data:`AUTO_CANDIDATE_MAX_STATE_DIM` dimensions, or with the brute-force search for datasets of
+        at most :data:`AUTO_CANDIDATE_MAX_BRUTE_BUILD` pairs, else 0 — the KD-tree's K-NN build degrades
+        in high dimension (measured: 22 s for Hopper's 860k 11-dim states, but 225 s for just 2000 of
+        Go1's 47-dim states), a full scan costs ``N^2`` (4.1 s for 19,669 Go1 states)
     :param neighbour_window: with ``candidate_neighbours=0``, dataset pairs ``i - w .. i + w`` are the
         candidates (upper bounds) of a query at dataset state ``i``
     :param calibration_samples: number of dataset keys used for the epsilon calibration
@@ -142,18 +147,22 @@ class DatasetConstraint:
     ) -> None:
         if not beta > 0:
             raise ValueError(f"beta must be > 0, got {beta}.")
+        if search not in ("auto", "kdtree", "brute"):
+            raise ValueError(f"search must be 'auto', 'kdtree' or 'brute', got {search!r}.")
         if not 0.0 < epsilon_percentile <= 100.0:
             raise ValueError(f"epsilon_percentile must be in (0, 100], got {epsilon_percentile}.")
         if epsilon is not None and not np.isfinite(epsilon):
             raise ValueError(f"epsilon must be finite, got {epsilon}.")
         if neighbour_window < 0:
             raise ValueError(f"neighbour_window must be >= 0, got {neighbour_window}.")
+        if search == "auto":
+            search = "brute" if dataset.obs_dim + dataset.action_dim > AUTO_BRUTE_FORCE_MIN_KEY_DIM else "kdtree"
         if candidate_neighbours is None:
-            candidate_neighbours = AUTO_CANDIDATES if dataset.obs_dim <= AUTO_CANDIDATE_MAX_STATE_DIM else 0
+            small_states = dataset.obs_dim <= AUTO_CANDIDATE_MAX_STATE_DIM
+            affordable_scan = search == "brute" and len(dataset) <= AUTO_CANDIDATE_MAX_BRUTE_BUILD
+            candidate_neighbours = AUTO_CANDIDATES if small_states or affordable_scan else 0
         if candidate_neighbours < 0:
             raise ValueError(f"candidate_neighbours must be >= 0, got {candidate_neighbours}.")
-        if search not in ("auto", "kdtree", "brute"):
-            raise ValueError(f"search must be 'auto', 'kdtree' or 'brute', got {search!r}.")
         if kdtree_threads is not None:
             set_kdtree_threads(kdtree_threads)
         self.beta = float(beta)
@@ -178,8 +187,6 @@ class DatasetConstraint:
         self.scaled_actions = self.scale_actions(dataset.actions)
         #: dataset keys ``[beta * s_hat, a]``, ``(N, obs_dim + action_dim)``: the one copy of the data
         self.dataset_keys = np.ascontiguousarray(self._keys_scaled(dataset.observations, self.scaled_actions))
-        if search == "auto":
-            search = "brute" if self.obs_dim + self.action_dim > AUTO_BRUTE_FORCE_MIN_KEY_DIM else "kdtree"
         #: the search in use, ``"kdtree"`` or ``"brute"``
         self.search: SearchKind = search
         #: the exact nearest-neighbour index over :attr:`dataset_keys` (same ``query`` call either way)
@@ -226,8 +233,10 @@ class DatasetConstraint:
         state_tree = KDTree(states, leafsize=leafsize) if self.search == "kdtree" else BruteForceIndex(states)
         index = np.empty((n, k), dtype=np.int32)
         radius = np.empty(n, dtype=np.float32)
+        if self.search == "brute":
+            chunk = min(chunk, 4096)  # a full scan per chunk: show progress sooner
         chunks = range(0, n, chunk)
-        if n > 4 * chunk:  # a few seconds per chunk on 1M pairs: show progress
+        if n > 4 * chunk:  # a few seconds per chunk: show progress
             from tqdm.auto import tqdm
 
             chunks = tqdm(chunks, desc=f"candidate lists (K={k})", unit="chunk", leave=False)

@@ -33,17 +33,19 @@ class BruteForceIndex:
     reported as distance ``inf`` and index ``N``.
 
     :param data: the points to search, ``(N, D)``; kept as a view when already float32 and contiguous
-    :param chunk_size: data points per matrix product (memory ``m * chunk_size`` floats per query batch)
+    :param chunk_size: data points per matrix product
+    :param query_block: queries per matrix product (memory: ``query_block * chunk_size`` floats, 64 MiB by default)
     :param extra_candidates: candidates kept beyond ``k`` per query before certification
     """
 
-    def __init__(self, data: np.ndarray, chunk_size: int = 16_384, extra_candidates: int = 8) -> None:
+    def __init__(self, data: np.ndarray, chunk_size: int = 16_384, query_block: int = 1024, extra_candidates: int = 8) -> None:
         data = np.ascontiguousarray(data, dtype=np.float32)
         if data.ndim != 2 or len(data) == 0:
             raise ValueError(f"data must be a non-empty (N, D) array, got shape {data.shape}.")
         self.data_pts = data
         self.n, self.dim = data.shape
         self.chunk_size = int(chunk_size)
+        self.query_block = int(query_block)
         self.extra_candidates = int(extra_candidates)
         self._data_t = th.from_numpy(data)
         self._sq_norms = (self._data_t.double() ** 2).sum(dim=1).float()
@@ -60,7 +62,9 @@ class BruteForceIndex:
         if not 1 <= k <= self.n:
             raise ValueError(f"k must be in [1, {self.n}], got {k}.")
         with th.no_grad():
-            sq_dist, index = self._certified_knn(queries, k)
+            # Blocks of queries bound the memory of the distance matrices (query_block x chunk_size floats).
+            parts = [self._certified_knn(block, k) for block in th.split(queries, self.query_block)]
+            sq_dist, index = th.cat([p[0] for p in parts]), th.cat([p[1] for p in parts])
         dist = sq_dist.sqrt().numpy().astype(np.float32)
         idx = index.numpy().astype(np.int64)
         if distance_upper_bound is not None:
