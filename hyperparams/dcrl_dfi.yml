@@ -13,7 +13,7 @@
 # dynamics_fit_kwargs.max_epochs). To fit it once and reuse it, e.g. across --optimize trials,
 # save a fitted one (`model.dynamics_model.save("hopper_dynamics.pt")`) and add
 # `dynamics_model: hopper_dynamics.pt` to the entry.
-# Go1 entries (Go1-v0 family) will be added by the lead once those envs and datasets exist.
+# Go1 entries (Go1-v0 and its variants) are at the end, on the go1-medium-expert-v0 dataset.
 
 ToyCarTracking-v0:
   dataset: toycar-p50

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -133,7 +134,12 @@ def main(args: argparse.Namespace) -> None:
             "after_dcrl_setup": rss_dcrl,
             "after_td3_buffer": rss_td3,
         },
-        "machine": {"cpus": th.get_num_threads(), "platform": platform.platform(), "torch": th.__version__},
+        "machine": {
+            "cpus": os.cpu_count(),
+            "torch_threads": th.get_num_threads(),
+            "platform": platform.platform(),
+            "torch": th.__version__,
+        },
         "runs": {},
     }
     for threads in args.threads:
