@@ -257,6 +257,24 @@ def test_generate_datasets(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert len(data) == 120 and data.metadata["kind"] == "medium"
 
 
+@needs_go1
+def test_datasets_cli_makes_go1_data_with_the_scripted_trot(tmp_path, capsys) -> None:
+    """``python -m sb3_dcrl.datasets make --env Go1-v0`` uses the scripted trot, not a SAC run."""
+    from sb3_dcrl.datasets import load_dataset
+    from sb3_dcrl.datasets.__main__ import main
+
+    out = tmp_path / "go1.hdf5"
+    args = ["make", "--env", "Go1-v0", "--kind", "expert", "--transitions", "150", "--out", str(out), "--no-progress"]
+    assert main(args) == 0
+    assert "scripted trot" in capsys.readouterr().out
+    data = load_dataset(str(out))
+    expected = generate_go1_dataset("Go1-v0", "expert", 150, seed=0, progress_bar=False)
+    np.testing.assert_array_equal(data.actions, expected.actions)
+    assert "sb3_dcrl.datasets make" in data.metadata["command"]
+    assert main(["make", "--env", "Go1-v0", "--kind", "medium-replay", "--out", str(tmp_path / "x.hdf5")]) != 0
+    assert "Go1 datasets come in kinds" in capsys.readouterr().err
+
+
 RENDER_SCRIPT = textwrap.dedent(
     """
     import sys, gymnasium as gym, numpy as np, sb3_dcrl

@@ -96,24 +96,34 @@ def cmd_make(args: argparse.Namespace, argv: Sequence[str]) -> int:
             raise FileExistsError(f"Minari dataset '{args.out}' already exists; pass --overwrite to replace it.")
     elif Path(args.out).exists() and not args.overwrite:
         raise FileExistsError(f"'{args.out}' already exists; pass --overwrite to replace it.")
-    data = make_dataset(
-        args.env,
-        args.kind,
-        policy=args.policy,
-        obs_norm=args.obs_norm,
-        n_transitions=args.transitions,
-        seed=args.seed,
-        expert_policy=args.expert_policy,
-        expert_obs_norm=args.expert_obs_norm,
-        deterministic=False if args.stochastic else None,
-        noise_std=args.noise_std,
-        n_envs=args.n_envs,
-        target_return=args.target_return,
-        train_steps=args.train_steps,
-        learning_starts=args.learning_starts,
-        progress_bar=not args.no_progress,
-        time_limit_s=None if args.time_limit is None else 60.0 * args.time_limit,
-    )
+    if args.env.startswith("Go1") and args.policy is None:
+        # The Go1 family's behaviour is the scripted trot (its noise level sets the kind), as a
+        # robot's stock controller would give; a policy zip still takes the generic path below.
+        from sb3_dcrl.envs.go1.datasets import DATASET_KINDS, generate_go1_dataset
+
+        if args.kind not in DATASET_KINDS:
+            raise ValueError(f"Go1 datasets come in kinds {', '.join(DATASET_KINDS)}; got '{args.kind}'.")
+        print(f"{args.env}: the scripted trot controller makes the '{args.kind}' data (no --policy given)")
+        data = generate_go1_dataset(args.env, args.kind, args.transitions, args.seed, progress_bar=not args.no_progress)
+    else:
+        data = make_dataset(
+            args.env,
+            args.kind,
+            policy=args.policy,
+            obs_norm=args.obs_norm,
+            n_transitions=args.transitions,
+            seed=args.seed,
+            expert_policy=args.expert_policy,
+            expert_obs_norm=args.expert_obs_norm,
+            deterministic=False if args.stochastic else None,
+            noise_std=args.noise_std,
+            n_envs=args.n_envs,
+            target_return=args.target_return,
+            train_steps=args.train_steps,
+            learning_starts=args.learning_starts,
+            progress_bar=not args.no_progress,
+            time_limit_s=None if args.time_limit is None else 60.0 * args.time_limit,
+        )
     data.metadata["command"] = "python -m sb3_dcrl.datasets " + " ".join(shlex.quote(a) for a in argv)
     if fmt == "minari":
         from sb3_dcrl.datasets.minari_io import save_minari
