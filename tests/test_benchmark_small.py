@@ -42,3 +42,23 @@ def test_dff_gamma_table_averages_over_seeds() -> None:
     assert lines[2].startswith("| 0.99 | 2 | 0.700 ± 0.100 (step 500) → 0.350 ± 0.050 (step 3000)")
     assert "10.500 ± 0.500" in lines[2]
     assert lines[3].startswith("| 0.5 | 1 | 0.200 (step 500) → 0.100 (step 3000)")
+
+
+def test_dfi_benchmark_report_and_locomotion_only_guard(tmp_path) -> None:
+    import argparse
+
+    import pytest
+
+    from sb3_dcrl.benchmark import dfi
+
+    records = [
+        {"task": "Hopper-v5", "dataset": "h.hdf5", "algo": algo, "seed": seed, "steps": 10, "return": ret}
+        for algo, seed, ret in (("dcrl_dfg", 0, 1.0), ("dcrl_dfg", 1, 3.0), ("dcrl_dfi", 0, 5.0), ("dcrl_dfi", 1, 5.0))
+    ]
+    table = dfi.report(records)
+    assert "**Hopper-v5** (`h.hdf5`, 10 gradient steps, seeds [0, 1])" in table
+    assert "| dcrl_dfg | 2 ± 1 |" in table and "| dcrl_dfi | 5 ± 0 |" in table
+    parser = argparse.ArgumentParser()
+    dfi.add_arguments(parser)
+    with pytest.raises(SystemExit, match="--locomotion-dataset"):
+        dfi.main(parser.parse_args(["--no-toycar", "--out", str(tmp_path)]))

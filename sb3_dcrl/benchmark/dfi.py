@@ -6,7 +6,7 @@ visits (exact distance above epsilon1 of the dataset), and the size of the feasi
 models' zones. On a locomotion dataset (optional): return, normalised score and OOD rate.
 
     python -m sb3_dcrl.benchmark dfi --steps 5000 --seeds 0 --out runs/dfi
-    python -m sb3_dcrl.benchmark dfi --locomotion-dataset hopper-medium-v5 --locomotion-env Hopper-v5
+    python -m sb3_dcrl.benchmark dfi --locomotion-dataset hopper-medium-v5 --locomotion-env Hopper-v5 --no-toycar
 """
 
 from __future__ import annotations
@@ -149,6 +149,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=5000, help="gradient steps of each algorithm")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--toycar-dataset", default="toycar-p50")
+    parser.add_argument("--no-toycar", action="store_true", help="skip the toy car part (locomotion only)")
     parser.add_argument("--eval-episodes", type=int, default=100, help="toy car evaluation episodes")
     parser.add_argument("--locomotion-dataset", default=None, help="e.g. hopper-medium-v5 (skipped when absent)")
     parser.add_argument("--locomotion-env", default="Hopper-v5")
@@ -164,7 +165,9 @@ def main(args: argparse.Namespace) -> None:
     th.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     dfi_kwargs = {"rollout_freq": args.rollout_freq, "dynamics_fit_kwargs": {"max_epochs": args.dynamics_epochs}}
-    records = run_toycar(args, dfi_kwargs)
+    if args.no_toycar and not args.locomotion_dataset:
+        raise SystemExit("--no-toycar leaves nothing to run: pass --locomotion-dataset as well.")
+    records = [] if args.no_toycar else run_toycar(args, dfi_kwargs)
     if args.locomotion_dataset:
         records += run_locomotion(args, dfi_kwargs)
     (args.out / "results.json").write_text(json.dumps(records, indent=2))
