@@ -193,3 +193,30 @@ def test_stored_settings_follow_the_in_package_defaults(monkeypatch):
     assert defaults["dff_gamma"] == 0.5 and defaults["dff_target_noise"] is False
     assert "dataset" not in defaults and "policy" not in defaults  # no non-scalar defaults
     assert bs.constructor_defaults("BehaviorCloning")  # BC's defaults are recorded too
+
+
+def test_the_command_line_exits_non_zero_when_a_run_fails(toycar_file, tmp_path, monkeypatch, capsys):
+    """The report is still written from what finished, and the exit status says that runs failed."""
+    from dataclasses import asdict
+
+    monkeypatch.delenv(bs.PEER_PYTHON_ENV, raising=False)
+    config_file = tmp_path / "tiny.json"
+    config_file.write_text(json.dumps(asdict(tiny_config(toycar_file, algorithms=["bc", "dcrl_dfg"], seeds=[0]))))
+    original = bs.train_in_package
+
+    def dfg_breaks(config, info, algo, *args, **kwargs):
+        if algo == "dcrl_dfg":
+            raise RuntimeError("out of memory (simulated)")
+        return original(config, info, algo, *args, **kwargs)
+
+    monkeypatch.setattr(bs, "train_in_package", dfg_breaks)
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit, match="1 run\\(s\\) failed"):
+        bs.cli(["--config", str(config_file), "--out", str(out), "--no-progress"])
+    printed = capsys.readouterr().out
+    assert "FAILED toycar-tiny dcrl_dfg seed 0: out of memory (simulated)" in printed
+    assert (out / "report.md").is_file() and len(bs.collect_results(out, tiny_config(toycar_file))) == 1
+    # Run again without the failure: only the failed run is trained, and the command succeeds.
+    monkeypatch.setattr(bs, "train_in_package", original)
+    bs.cli(["--config", str(config_file), "--out", str(out), "--no-progress"])
+    assert "1 runs to do, 1 already finished" in capsys.readouterr().out

@@ -317,7 +317,11 @@ def _progress(bar: Any, steps: int, record: dict[str, Any], info: DatasetInfo) -
 
 
 def run_scores(
-    config: ScoresConfig, out: str | Path, peer_python: str | None = None, progress: bool = True
+    config: ScoresConfig,
+    out: str | Path,
+    peer_python: str | None = None,
+    progress: bool = True,
+    failures: list[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Run every (dataset, algorithm, seed) of ``config`` not finished yet in ``out``, then return all results.
 
@@ -328,6 +332,7 @@ def run_scores(
     :param out: results folder
     :param peer_python: Python with d3rlpy for the peers (default ``$SB3_DCRL_PEER_PYTHON``); None skips them
     :param progress: show a progress bar over the gradient steps still to run
+    :param failures: a list that receives one line per failed run (the command line exits non-zero then)
     :return: the finished runs, as :func:`collect_results` reads them
     """
     from tqdm.auto import tqdm
@@ -353,7 +358,7 @@ def run_scores(
                     continue
                 todo.append((info, algo, seed, folder))
     print(f"[scores] {config.name}: {len(todo)} runs to do, {skipped} already finished (reused) in {out}")
-    failures = []
+    failures = [] if failures is None else failures
     with tqdm(total=len(todo) * config.steps, unit="step", disable=not progress or not todo, smoothing=0.05) as bar:
         for info, algo, seed, folder in todo:
             bar.set_description(f"{info.label} {algo} seed {seed}")
@@ -632,13 +637,17 @@ def cli(argv: Sequence[str] | None = None) -> None:
         "quick" if args.quick else args.config, datasets=args.datasets, algorithms=args.algorithms, seeds=args.seeds
     )
     out = args.out or Path("runs") / f"scores-{config.name}"
+    failures: list[str] = []
     if args.report_only:
         results = collect_results(out, config)
     else:
-        results = run_scores(config, out, args.peer_python, progress=not args.no_progress)
+        results = run_scores(config, out, args.peer_python, progress=not args.no_progress, failures=failures)
     report = write_report(config, results, out, args.docs)
     print(report.read_text())
     print(f"[scores] report: {report}; per-cell CSV: {out / 'scores.csv'}; curves: {out / 'curves.png'}")
+    if failures:
+        # The report shows what finished; the exit status tells a script that some runs did not.
+        raise SystemExit(f"[scores] {len(failures)} run(s) failed (listed above); run the command again to retry them.")
 
 
 if __name__ == "__main__":
