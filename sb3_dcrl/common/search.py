@@ -42,7 +42,6 @@ class BruteForceIndex:
         data = np.ascontiguousarray(data, dtype=np.float32)
         if data.ndim != 2 or len(data) == 0:
             raise ValueError(f"data must be a non-empty (N, D) array, got shape {data.shape}.")
-        self.data_pts = data
         self.n, self.dim = data.shape
         self.chunk_size = int(chunk_size)
         self.query_block = int(query_block)
@@ -84,10 +83,7 @@ class BruteForceIndex:
             chunk = self._data_t[lo : lo + self.chunk_size]
             rank = th.addmm(self._sq_norms[None, lo : lo + self.chunk_size], queries, chunk.T, alpha=-2.0)
             values, where = th.topk(rank, min(keep, len(chunk)), dim=1, largest=False)
-            merged_values = th.cat([best_rank, values], dim=1)
-            merged_index = th.cat([best_index, where + lo], dim=1)
-            best_rank, order = th.topk(merged_values, keep, dim=1, largest=False)
-            best_index = merged_index.gather(1, order)
+            best_rank, best_index = _keep_smallest(best_rank, best_index, values, where + lo, keep)
         # Distances of the candidates from the differences, the reference computation.
         exact = ((self._data_t[best_index] - queries[:, None, :]) ** 2).sum(dim=2)
         exact_sorted, order = exact.sort(dim=1)
@@ -112,8 +108,16 @@ class BruteForceIndex:
         for lo in range(0, self.n, step):
             chunk = self._data_t[lo : lo + step]
             sq = ((chunk[None, :, :] - queries[:, None, :]) ** 2).sum(dim=2)
-            merged = th.cat([best, sq], dim=1)
-            merged_index = th.cat([best_index, th.arange(lo, lo + len(chunk)).expand(len(queries), -1)], dim=1)
-            best, order = th.topk(merged, k, dim=1, largest=False)
-            best_index = merged_index.gather(1, order)
+            chunk_index = th.arange(lo, lo + len(chunk)).expand(len(queries), -1)
+            best, best_index = _keep_smallest(best, best_index, sq, chunk_index, k)
         return best, best_index
+
+
+def _keep_smallest(
+    values: th.Tensor, index: th.Tensor, new_values: th.Tensor, new_index: th.Tensor, keep: int
+) -> tuple[th.Tensor, th.Tensor]:
+    """The ``keep`` smallest values per row of two candidate sets, with their indices (a running top-k)."""
+    merged_values = th.cat([values, new_values], dim=1)
+    merged_index = th.cat([index, new_index], dim=1)
+    kept, order = th.topk(merged_values, keep, dim=1, largest=False)
+    return kept, merged_index.gather(1, order)

@@ -88,7 +88,8 @@ class DCRL_DFG(OfflineAlgorithm):
         busy with other work it can be slower (docs/benchmarks.md), then pass ``False``
     :param candidate_neighbours: nearest dataset states kept per dataset state as candidates of the exact
         search; they certify most near-data queries without a KD-tree search (0: trajectory window only;
-        ``None``: 32 for states of at most 17 dimensions, else 0, see :class:`DatasetConstraint`)
+        ``None``: 32 for states of at most 17 dimensions, or with the full-scan search for datasets of at
+        most 100,000 pairs, else 0, see :class:`DatasetConstraint`)
     :param neighbour_window: trajectory neighbours used as candidates when ``candidate_neighbours=0``
     :param search: exact search of the uncertified queries: ``"kdtree"``, ``"brute"`` (a certified full
         scan, faster for keys of many dimensions such as Go1's 59) or ``"auto"`` (see :class:`DatasetConstraint`)
