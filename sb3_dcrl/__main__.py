@@ -32,12 +32,28 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on 2 cores, see docs)")
-    parser.add_argument("--save", type=Path, default=Path("runs/dcrl_model"), help="where to save the zip")
+    parser.add_argument(
+        "--save",
+        type=Path,
+        default=Path("runs/dcrl_model"),
+        help="where to save the zip (an existing file is kept: the model then goes to <name>_1.zip, ...)",
+    )
     parser.add_argument(
         "--hyperparams", type=json.loads, default={}, help="extra algorithm arguments as JSON, e.g. '{\"beta\": 1.0}'"
     )
     parser.add_argument("--verbose", type=int, default=1)
     return parser.parse_args(argv)
+
+
+def free_zip_path(path: Path) -> Path:
+    """``path`` as a ``.zip``, or, when that file exists, the first free ``<stem>_<n>.zip`` beside it:
+    a rerun never overwrites an earlier model."""
+    target = path.with_suffix(".zip")
+    n = 1
+    while target.exists():
+        target = path.with_name(f"{path.stem}_{n}.zip")
+        n += 1
+    return target
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -52,8 +68,9 @@ def main(argv: list[str] | None = None) -> None:
     env = gym.make(args.env)
     model = algo_class("MlpPolicy", env, dataset=data, seed=args.seed, verbose=args.verbose, **args.hyperparams)
     model.learn(args.steps, log_interval=max(1, args.steps // 5), progress_bar=True)
-    args.save.parent.mkdir(parents=True, exist_ok=True)
-    model.save(args.save)
+    save_path = free_zip_path(args.save)
+    save_path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(save_path)
     eval_env = gym.make(args.env)
     eval_env.reset(seed=args.seed + 10_000)
     returns, lengths = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, return_episode_rewards=True)
@@ -63,7 +80,7 @@ def main(argv: list[str] | None = None) -> None:
         f"(dataset episodes: {dataset_returns.mean():.2f} ± {dataset_returns.std():.2f}), "
         f"mean length {np.mean(lengths):.1f}"
     )
-    print(f"model saved to {args.save.with_suffix('.zip')}")
+    print(f"model saved to {save_path}")
 
 
 if __name__ == "__main__":
