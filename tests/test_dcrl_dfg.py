@@ -221,3 +221,40 @@ def test_fused_adam_is_a_default_that_is_not_saved(tmp_path, pendulum_data, pend
     own = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs={"optimizer_kwargs": {"eps": 1e-5}})
     assert not own.critic.optimizer.defaults.get("fused")
     assert own.policy._get_constructor_parameters()["optimizer_kwargs"] == {"eps": 1e-5}
+
+
+@pytest.mark.parametrize("cost_kind", ["value", "binary"])
+def test_dominated_next_queries_change_no_target(pendulum_data, pendulum_env, cost_kind: str) -> None:
+    """Leaving out the next-state searches whose cost cannot change the DFF target gives the same targets."""
+    # Trajectory-window candidates: no query is certified, so every dominated one is a search left out.
+    kwargs = {"cost_kind": cost_kind, "candidate_neighbours": 0, "prefetch": False, "seed": 0, **SMALL}
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **kwargs)
+    model.learn(300)  # the target DFFs move away from their initial values
+    batch = model.replay_buffer.sample(256)
+    prepared = {}
+    for skip in (True, False):
+        model.skip_dominated_next_queries = skip
+        model.reset_nn_timing()
+        th.manual_seed(1)  # the same target smoothing noise
+        prepared[skip] = model._prepare(batch)
+        if skip:
+            skipped, queries = model.nn_timing["next_skipped"], model.nn_timing["next_queries"]
+    assert 0 < skipped < queries
+    assert model.nn_timing["next_skipped"] == 0
+    d_skip, d_full = prepared[True].distances[2], prepared[False].distances[2]
+    assert th.all(d_skip >= d_full)  # the dominated ones keep their upper bound
+    for a, b in zip(model._td_targets(prepared[True], d_skip), model._td_targets(prepared[False], d_full)):
+        th.testing.assert_close(a, b, rtol=0.0, atol=0.0)
+    th.testing.assert_close(prepared[True].distances[0], prepared[False].distances[0], rtol=0.0, atol=0.0)
+
+
+def test_skipping_dominated_queries_trains_identically_inline(pendulum_data, pendulum_env) -> None:
+    """Without prefetch the shortcut changes no number of the training (same seed, same parameters)."""
+    params = []
+    for skip in (True, False):
+        model = DCRL_DFG(
+            "MlpPolicy", pendulum_env, dataset=pendulum_data, prefetch=False, skip_dominated_next_queries=skip, seed=0, **SMALL
+        )
+        model.learn(200)
+        params.append(th.cat([p.detach().flatten() for p in model.policy.parameters()]))
+    assert th.equal(params[0], params[1])

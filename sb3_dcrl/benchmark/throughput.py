@@ -57,6 +57,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-lists", action="store_true", help="also measure DCRL_DFG without candidate lists (candidate_neighbours=0)"
     )
+    parser.add_argument(
+        "--no-skip",
+        action="store_true",
+        help="also measure DCRL_DFG searching every next-state query (skip_dominated_next_queries=False)",
+    )
     parser.add_argument("--model-kwargs", type=json.loads, default={}, help="JSON dict of extra DCRL_DFG arguments")
     parser.add_argument(
         "--init-model",
@@ -96,6 +101,9 @@ def main(args: argparse.Namespace) -> None:
     if args.no_lists:
         no_lists = {**kwargs, "candidate_neighbours": 0}
         variants["no_lists"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **no_lists)  # type: ignore[arg-type]
+    if args.no_skip:
+        no_skip = {**kwargs, "skip_dominated_next_queries": False}
+        variants["no_skip"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **no_skip)  # type: ignore[arg-type]
     if args.dfi:
         from sb3_dcrl import DCRL_DFI
 
@@ -166,6 +174,10 @@ def main(args: argparse.Namespace) -> None:
                 )
                 shares.setdefault(f"{name}_nn_compute_share", []).append(
                     (timing["compute"] + timing["candidates"]) / timing["step"]
+                )
+                # Next-state searches left out because their cost could not change the DFF target.
+                shares.setdefault(f"{name}_next_skipped_fraction", []).append(
+                    timing["next_skipped"] / max(1.0, timing["next_queries"])
                 )
                 queries = max(1, constraint.refined_count - refined0)
                 shares.setdefault(f"{name}_tree_improved_fraction", []).append(

@@ -45,6 +45,8 @@ class _PreparedBatch(NamedTuple):
     #: the DFF's next action at s' (the same tensor when ``dff_target_noise``)
     dff_next_actions: th.Tensor
     distances: Future | tuple[th.Tensor, th.Tensor, th.Tensor]
+    #: all target members at s' (:meth:`DCRL_DFG._target_values`), when computed with the queries
+    target_values: th.Tensor | None = None
 
 
 class DCRL_DFG(OfflineAlgorithm):
@@ -82,10 +84,16 @@ class DCRL_DFG(OfflineAlgorithm):
     :param nn_action_weight: weight of PRDC's ``||pi(s) - a_nn||^2`` term (0: off)
     :param normalize_states: normalise observations with the dataset statistics (policy and keys)
     :param prefetch: compute the next batch's exact distances in a worker thread while the networks
-        update (the actions used are those of the networks before the update, and the costs are
-        exact for those actions). On by default: on the idle 2-core project machine it made training
-        1.76x faster on ``hopper-medium-v5`` and 1.17x on the toy car task; on a machine whose cores are
-        busy with other work it can be slower (docs/benchmarks.md), then pass ``False``
+        update (the actions used, and the target members' values at ``s'``, are those of the networks
+        before the update, and the costs are exact for those actions). On by default: on the idle
+        2-core project machine it made training 1.76x faster on ``hopper-medium-v5`` and 1.17x on the
+        toy car task; on a machine whose cores are busy with other work it can be slower
+        (docs/benchmarks.md), then pass ``False``
+    :param skip_dominated_next_queries: leave out the exact search of a next-state query whose cost cannot
+        change the DFF target: ``h(s', a')`` enters it only through ``max(h(s', a'), max_j F_j_target(s', a'))``,
+        ``h`` grows with the distance and the candidates bound the distance by ``U``, so when
+        ``h(U) <= max_j F_j_target(s', a')`` the target is that max whatever the exact distance. The
+        targets are identical either way (tested); only the work changes
     :param candidate_neighbours: nearest dataset states kept per dataset state as candidates of the exact
         search; they certify most near-data queries without a KD-tree search (0: trajectory window only;
         ``None``: 32 for states of at most 17 dimensions, or with the full-scan search for datasets of at
@@ -132,6 +140,7 @@ class DCRL_DFG(OfflineAlgorithm):
         nn_action_weight: float = 0.0,
         normalize_states: bool = True,
         prefetch: bool = True,
+        skip_dominated_next_queries: bool = True,
         candidate_neighbours: int | None = None,
         neighbour_window: int = 2,
         search: SearchKind = "auto",
@@ -171,6 +180,7 @@ class DCRL_DFG(OfflineAlgorithm):
         self.lambda_max = lambda_max
         self.nn_action_weight = nn_action_weight
         self.prefetch = prefetch
+        self.skip_dominated_next_queries = skip_dominated_next_queries
         self.candidate_neighbours = candidate_neighbours
         self.neighbour_window = neighbour_window
         self.search = search
@@ -274,6 +284,9 @@ class DCRL_DFG(OfflineAlgorithm):
     def _prepare(self, batch: DatasetConstraintSamples) -> _PreparedBatch:
         """Policy and target actions of a batch, and its exact distance queries (in a worker if prefetching)."""
         policy_actions, next_actions, dff_next = self._policy_and_target_actions(batch.observations, batch.next_observations)
+        target_values = None
+        if self.skip_dominated_next_queries:
+            target_values = self._target_values(batch.next_observations, next_actions, dff_next)
         candidates_start = time.perf_counter()
         constraint = self.constraint
         # Candidate bounds on the training device now; the KD-tree refinement (GIL released) later.
@@ -283,17 +296,47 @@ class DCRL_DFG(OfflineAlgorithm):
         # Next states that are not dataset states (episode ends) need a full query, except true
         # terminations, whose next state is never bootstrapped from.
         outside = (~inside) & (batch.dones[:, 0] < 0.5)
+        n_queries = int(inside.sum()) + int(outside.sum())
+        next_bounds = next_query.bound.copy()
+        searched = np.ones(len(next_bounds), dtype=bool)
+        if target_values is not None:
+            searched, outside = self._undominated(target_values, inside, outside, next_query)
+            next_query = CandidateQuery(*(part[searched] for part in next_query))
         outside_query = (batch.next_observations[outside].cpu().numpy(), dff_next[outside].cpu().numpy())
-        args = (policy_query, next_query, outside_query, inside.cpu().numpy(), outside.cpu().numpy())
-        self.nn_timing["candidates"] += time.perf_counter() - candidates_start
+        args = (policy_query, next_query, outside_query, inside.cpu().numpy(), outside.cpu().numpy(), next_bounds, searched)
+        timing = self.nn_timing
+        timing["next_queries"] += n_queries
+        timing["next_skipped"] += n_queries - int(searched.sum()) - int(outside.sum())
+        timing["candidates"] += time.perf_counter() - candidates_start
         if self.prefetch:
             if self._executor is None:
                 # OpenMP's thread count is per calling thread: set pykdtree's to 1 in the worker as well.
                 self._executor = ThreadPoolExecutor(
                     max_workers=1, thread_name_prefix="dcrl-nn", initializer=set_kdtree_threads, initargs=(1,)
                 )
-            return _PreparedBatch(batch, policy_actions, next_actions, dff_next, self._executor.submit(self._distances, *args))
-        return _PreparedBatch(batch, policy_actions, next_actions, dff_next, self._distances(*args))
+            pending = self._executor.submit(self._distances, *args)
+            return _PreparedBatch(batch, policy_actions, next_actions, dff_next, pending, target_values)
+        return _PreparedBatch(batch, policy_actions, next_actions, dff_next, self._distances(*args), target_values)
+
+    def _undominated(
+        self, target_values: th.Tensor, inside: th.Tensor, outside: th.Tensor, next_query: CandidateQuery
+    ) -> tuple[np.ndarray, th.Tensor]:
+        """Which next-state queries can change the DFF target: ``(searched, among the in-dataset next
+        states; outside, the remaining full queries)``.
+
+        The target takes ``max(h(s', a'), max_j F_j_target(s', a'))``, and ``h`` is non-decreasing in the
+        distance ``d``. A query bounded by ``d <= U`` with ``h(U) <= max_j F_j_target`` is dominated: any
+        ``d`` gives the same target, and ``U`` stands in for it. A full query (no candidates) is bounded
+        by ``h(d_max)``, the largest cost. The comparison uses the same float32 arithmetic as the target.
+        """
+        constraint = self.constraint
+        f_max = target_values[:, self.critic.n_critics :].max(dim=1).values.cpu()
+        bound_cost = constraint.cost_from_distance(th.as_tensor(next_query.bound), self.epsilon_, self.cost_kind)
+        # Certified queries cost no search: they stay, so that the statistics count them as certified.
+        searched = ~((bound_cost <= f_max[inside.cpu()]).numpy() & ~next_query.certified)
+        top_cost = constraint.cost_from_distance(th.tensor(constraint.d_max, dtype=th.float32), self.epsilon_, self.cost_kind)
+        outside = outside & ~(top_cost <= f_max).to(outside.device)
+        return searched, outside
 
     def _distances(
         self,
@@ -302,8 +345,14 @@ class DCRL_DFG(OfflineAlgorithm):
         outside_query: tuple[np.ndarray, np.ndarray],
         inside: np.ndarray,
         outside: np.ndarray,
+        next_bounds: np.ndarray,
+        searched: np.ndarray,
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        """Exact ``d(s, pi(s))``, its nearest dataset index, and ``d(s', a')``; timed for the logs."""
+        """Exact ``d(s, pi(s))``, its nearest dataset index, and ``d(s', a')``; timed for the logs.
+
+        ``next_bounds`` are the candidate bounds of all in-dataset next states, ``searched`` those of
+        them in ``next_query``; the others are dominated and keep their bound (see :meth:`_undominated`).
+        Dominated next states outside the dataset (not in ``outside``) get ``d_max``."""
         start = time.perf_counter()
         constraint = self.constraint
         # One KD-tree call for the policy's and the next states' queries (a call has a fixed cost).
@@ -312,7 +361,11 @@ class DCRL_DFG(OfflineAlgorithm):
         distances, nearest_all = constraint.refine(*merged)
         d_policy, nearest = distances[:n_policy], nearest_all[:n_policy]
         d_next = np.zeros(len(inside), dtype=np.float32)
-        d_next[inside] = distances[n_policy:]
+        d_inside = next_bounds.astype(np.float32)
+        d_inside[searched] = distances[n_policy:]
+        d_next[inside] = d_inside
+        # Not bootstrapped (true terminations) or dominated: any value in [d, d_max] gives the same target.
+        d_next[~inside & ~outside] = constraint.d_max
         if outside.any():
             d_next[outside] = constraint.query_scaled(*outside_query)[0]
         self.nn_timing["compute"] += time.perf_counter() - start
@@ -354,15 +407,8 @@ class DCRL_DFG(OfflineAlgorithm):
         policy_actions = prepared.policy_actions
 
         with th.no_grad():
-            # Every dataset pair is a dataset key: d = 0, so h(s, a) = cost(0) exactly.
-            cost = constraint.cost_from_distance(th.zeros_like(batch.rewards), self.epsilon_, self.cost_kind)
-            next_cost = constraint.cost_from_distance(d_next[:, None], self.epsilon_, self.cost_kind)
             policy_cost = constraint.cost_from_distance(d_policy[:, None], self.epsilon_, self.cost_kind)
-            target_values = self._target_values(batch.next_observations, prepared.next_actions, prepared.dff_next_actions)
-            next_q = target_values[:, :n_q].min(dim=1, keepdim=True).values
-            target_q = batch.rewards + (1.0 - batch.dones) * self.gamma * next_q
-            next_f = target_values[:, n_q:]
-            target_f = reachability_target(cost, next_cost, next_f, batch.dones, self.dff_gamma)
+        target_q, target_f = self._td_targets(prepared, d_next)
 
         # The fused ensemble on the dataset pairs (all members), and its DFF members on the policy's pairs.
         data_values = self.critic.all_values(batch.observations, batch.actions)
@@ -400,6 +446,22 @@ class DCRL_DFG(OfflineAlgorithm):
             self._record("time/nn_compute_share", compute / step)
             self._timing_logged = dict(timing)
 
+    def _td_targets(self, prepared: _PreparedBatch, d_next: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """The TD3 target of the Q members and the reachability target of the DFFs, ``(B, 1)`` each."""
+        batch, n_q = prepared.batch, self.critic.n_critics
+        constraint = self.constraint
+        with th.no_grad():
+            # Every dataset pair is a dataset key: d = 0, so h(s, a) = cost(0) exactly.
+            cost = constraint.cost_from_distance(th.zeros_like(batch.rewards), self.epsilon_, self.cost_kind)
+            next_cost = constraint.cost_from_distance(d_next[:, None], self.epsilon_, self.cost_kind)
+            target_values = prepared.target_values
+            if target_values is None:
+                target_values = self._target_values(batch.next_observations, prepared.next_actions, prepared.dff_next_actions)
+            next_q = target_values[:, :n_q].min(dim=1, keepdim=True).values
+            target_q = batch.rewards + (1.0 - batch.dones) * self.gamma * next_q
+            target_f = reachability_target(cost, next_cost, target_values[:, n_q:], batch.dones, self.dff_gamma)
+        return target_q, target_f
+
     def _actor_step(self, batch: DatasetConstraintSamples, constraint: DatasetConstraint, nearest: th.Tensor) -> None:
         n_q = self.critic.n_critics
         actions = self.actor(batch.observations)
@@ -433,8 +495,11 @@ class DCRL_DFG(OfflineAlgorithm):
     def reset_nn_timing(self) -> None:
         """Reset :attr:`nn_timing`: cumulative seconds of the training steps (``step``), of the candidate
         bounds (``candidates``), of the KD-tree work (``compute``, in the worker when prefetching) and of
-        the loop waiting for it (``wait``), and the number of ``steps``; the throughput benchmark reads it."""
-        self.nn_timing: dict[str, float] = dict.fromkeys(("step", "candidates", "compute", "wait", "steps"), 0.0)
+        the loop waiting for it (``wait``), the number of ``steps``, of next-state queries (``next_queries``)
+        and of those left out as dominated (``next_skipped``); the throughput benchmark reads it."""
+        self.nn_timing: dict[str, float] = dict.fromkeys(
+            ("step", "candidates", "compute", "wait", "steps", "next_queries", "next_skipped"), 0.0
+        )
         self._timing_logged = dict(self.nn_timing)
 
 

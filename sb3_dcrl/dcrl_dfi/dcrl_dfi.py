@@ -104,6 +104,11 @@ class DCRL_DFI(DCRL_DFG):
     ) -> None:
         if kwargs.get("nn_action_weight", 0.0) > 0:
             raise ValueError("nn_action_weight (the PRDC ablation) is a DCRL_DFG option; DCRL_DFI does not use it.")
+        if kwargs.pop("skip_dominated_next_queries", False):
+            raise ValueError(
+                "skip_dominated_next_queries is a DCRL_DFG option: DCRL_DFI's two-level DFF targets search every "
+                "next-state query."
+            )
         if epsilon2 is not None and kwargs.get("epsilon") is not None and not kwargs["epsilon"] < epsilon2:
             raise ValueError(f"epsilon1 must be < epsilon2, got epsilon={kwargs['epsilon']} and epsilon2={epsilon2}.")
         if epsilon2 is None and not epsilon2_scale > 1.0:
@@ -141,7 +146,13 @@ class DCRL_DFI(DCRL_DFG):
         policy_kwargs = dict(kwargs.pop("policy_kwargs", None) or {})
         policy_kwargs.setdefault("n_feasibility", 4)
         super().__init__(
-            policy, env, dataset=dataset, policy_kwargs=policy_kwargs, _init_setup_model=_init_setup_model, **kwargs
+            policy,
+            env,
+            dataset=dataset,
+            policy_kwargs=policy_kwargs,
+            skip_dominated_next_queries=False,
+            _init_setup_model=_init_setup_model,
+            **kwargs,
         )
 
     # ------------------------------------------------------------------------------------------ setup
