@@ -220,3 +220,21 @@ def test_the_command_line_exits_non_zero_when_a_run_fails(toycar_file, tmp_path,
     monkeypatch.setattr(bs, "train_in_package", original)
     bs.cli(["--config", str(config_file), "--out", str(out), "--no-progress"])
     assert "1 runs to do, 1 already finished" in capsys.readouterr().out
+
+
+def test_a_peer_python_that_lacks_a_module_is_refused_before_training(tmp_path):
+    """The peers' imports are checked once, and the error names the missing module and the fix."""
+    missing = tmp_path / "python-without-imageio"
+    missing.write_text(
+        "#!/bin/sh\necho 'Traceback (most recent call last):' >&2\n"
+        "echo \"ModuleNotFoundError: No module named 'imageio'\" >&2\nexit 1\n"
+    )
+    missing.chmod(missing.stat().st_mode | stat.S_IEXEC)
+    with pytest.raises(ValueError, match=r"No module named 'imageio'.*pip install"):
+        bs.check_peer_python(str(missing))
+    with pytest.raises(ValueError, match="cannot be started"):
+        bs.check_peer_python(str(tmp_path / "no-such-python"))
+    fine = tmp_path / "python-with-everything"
+    fine.write_text("#!/bin/sh\nexit 0\n")
+    fine.chmod(fine.stat().st_mode | stat.S_IEXEC)
+    bs.check_peer_python(str(fine))

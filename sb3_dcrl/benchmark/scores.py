@@ -190,6 +190,26 @@ def peer_skip_reason(info: DatasetInfo, peer_python: str | None) -> str | None:
     return None
 
 
+#: What the peer runs import (``peers.py``; Gymnasium's MuJoCo tasks need imageio and mujoco).
+PEER_IMPORTS = ("d3rlpy", "h5py", "mujoco", "gymnasium.envs.mujoco")
+
+
+def check_peer_python(peer_python: str) -> None:
+    """Fail before any training when the peer Python cannot run the peers, naming what it lacks."""
+    code = "import " + ", ".join(PEER_IMPORTS)
+    try:
+        done = subprocess.run([peer_python, "-c", code], capture_output=True, text=True, timeout=300)
+    except OSError as error:
+        raise ValueError(f"the peer Python {peer_python!r} cannot be started: {error}") from error
+    if done.returncode != 0:
+        lines = [line for line in done.stderr.strip().splitlines() if line.strip()]
+        raise ValueError(
+            f"the peer Python {peer_python!r} cannot import what the d3rlpy peers need ({', '.join(PEER_IMPORTS)}): "
+            f"{lines[-1] if lines else 'exit status ' + str(done.returncode)}. Install them in its environment, "
+            "e.g. `pip install torch==2.13.0 d3rlpy==2.8.1 h5py mujoco imageio` (docs/benchmarks.md)."
+        )
+
+
 # ---------------------------------------------------------------------------------------------- runs
 def run_dir(out: str | Path, config: ScoresConfig, label: str, algo: str, seed: int) -> Path:
     """Log folder of one run."""
@@ -342,6 +362,9 @@ def run_scores(
     infos = [dataset_info(config, spec) for spec in config.datasets]
     todo, skipped = [], 0
     reasons = {info.label: peer_skip_reason(info, peer_python) for info in infos}
+    if peer_python is not None and any(r is None for r in reasons.values()):
+        if any(a in peers.PEER_ALGORITHMS for a in config.algorithms):
+            check_peer_python(peer_python)
     for label, reason in reasons.items():
         if reason is not None and any(a in peers.PEER_ALGORITHMS for a in config.algorithms):
             print(f"[scores] skipping the d3rlpy peers on {label}: {reason}")
