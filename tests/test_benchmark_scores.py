@@ -193,6 +193,10 @@ def test_stored_settings_follow_the_in_package_defaults(monkeypatch):
     assert defaults["dff_gamma"] == 0.5 and defaults["dff_target_noise"] is False
     assert "dataset" not in defaults and "policy" not in defaults  # no non-scalar defaults
     assert bs.constructor_defaults("BehaviorCloning")  # BC's defaults are recorded too
+    # DCRL_DFI takes DCRL_DFG's arguments through **kwargs: their defaults make its runs stale too.
+    dfi = bs.constructor_defaults("DCRL_DFI")
+    assert dfi["dff_gamma"] == 0.5 and dfi["rollout_horizon"] == 3
+    assert dfi["skip_dominated_next_queries"] is False and dfi["nn_action_weight"] == 0.0
 
 
 def test_the_command_line_exits_non_zero_when_a_run_fails(toycar_file, tmp_path, monkeypatch, capsys):

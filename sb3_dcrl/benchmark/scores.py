@@ -224,11 +224,17 @@ def constructor_defaults(class_name: str) -> dict[str, Any]:
     from sb3_dcrl.benchmark.bc import BehaviorCloning
 
     classes: dict[str, type] = {"DCRL_DFG": DCRL_DFG, "DCRL_DFI": DCRL_DFI, "BehaviorCloning": BehaviorCloning}
-    return {
-        name: p.default
-        for name, p in inspect.signature(classes[class_name]).parameters.items()
-        if isinstance(p.default, (bool, int, float, str)) and not name.startswith("_")
-    }
+    cls = classes[class_name]
+    defaults: dict[str, Any] = {}
+    # A subclass passes its parent's arguments through **kwargs: the parent's defaults are its defaults too.
+    for klass in reversed([k for k in cls.__mro__ if k in classes.values()]):
+        defaults.update(
+            (name, p.default)
+            for name, p in inspect.signature(klass).parameters.items()
+            if isinstance(p.default, (bool, int, float, str)) and not name.startswith("_")
+        )
+    defaults.update(getattr(cls, "fixed_arguments", {}))
+    return defaults
 
 
 def run_settings(config: ScoresConfig, info: DatasetInfo, algo: str, seed: int) -> dict[str, Any]:

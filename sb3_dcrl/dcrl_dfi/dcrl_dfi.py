@@ -80,6 +80,8 @@ class DCRL_DFI(DCRL_DFG):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+    #: DCRL_DFG arguments that DCRL_DFI holds at these values (it refuses others)
+    fixed_arguments: ClassVar[dict[str, Any]] = {"nn_action_weight": 0.0, "skip_dominated_next_queries": False}
 
     def __init__(
         self,
