@@ -122,6 +122,23 @@ def test_report_marks_the_best_cell_and_where_dcrl_loses():
     assert "DCRL-DFG, 40.5" in line and "IQL (d3rlpy) (60.5)" in line and "PRDC ablation" not in line
 
 
+def test_report_lists_runs_made_with_other_defaults():
+    """A finished run stays in the table, and the report names the defaults it was made with."""
+    now = bs.constructor_defaults("DCRL_DFG")
+    current = {"dataset": "d", "algo": "dcrl_dfg", "seed": 0, "defaults": dict(now)}
+    older = {"dataset": "d", "algo": "dcrl_dfg", "seed": 1, "defaults": {**now, "dff_gamma": 0.99}}
+    older["defaults"].pop("search")
+    peer = {"dataset": "d", "algo": "iql", "seed": 0}
+    (line,) = bs.stale_defaults([current, older, peer])
+    assert line.startswith("- d DCRL-DFG seed 1:")
+    assert "dff_gamma = 0.99 (now 0.5)" in line and "not recorded: search" in line
+    config = bs.ScoresConfig("t", ["d"], ["dcrl_dfg", "iql"], [0, 1], 10, 5, 1, 1)
+    scored = [{**r, "steps": 10, "final_score": 1.0, "train_seconds": 1.0} for r in (current, older, peer)]
+    report = bs.report_markdown(config, scored)
+    assert "other class defaults" in report and "dff_gamma = 0.99 (now 0.5)" in report
+    assert "other class defaults" not in bs.report_markdown(config, [scored[0], scored[2]])
+
+
 def test_peer_lines_are_parsed():
     seen = []
     assert bs.parse_peer_line('{"step": 5, "returns": [1.0], "seconds": 0.1}\n', seen.append) == {}

@@ -16,7 +16,7 @@ def test_throughput_reports_ratio_fallback_and_memory(tmp_path, pendulum_data, p
     init.save(tmp_path / "init.zip")
     out = tmp_path / "throughput.json"
     args = ["--dataset", str(path), "--env", "Pendulum-v1", "--warmup", "4", "--steps", "6", "--rounds", "1"]
-    variants = ["--no-lists", "--no-skip"]
+    variants = ["--no-lists", "--skip"]
     throughput.cli([*args, "--threads", "1", *variants, "--init-model", str(tmp_path / "init.zip"), "--out", str(out)])
     result = json.loads(out.read_text())
     run = result["runs"]["threads=1"]
@@ -24,7 +24,7 @@ def test_throughput_reports_ratio_fallback_and_memory(tmp_path, pendulum_data, p
         assert run[f"{name}_steps_per_s"] > 0 and run[f"{name}_ratio_to_td3"] > 0
         assert 0.0 <= run[f"{name}_fallback_fraction"] <= 1.0
     assert run["no_lists_fallback_fraction"] == 1.0  # without lists nothing is certified
-    assert run["no_skip_next_skipped_fraction"] == 0.0 and 0.0 <= run["prefetch_next_skipped_fraction"] <= 1.0
+    assert run["prefetch_next_skipped_fraction"] == 0.0 and 0.0 <= run["skip_next_skipped_fraction"] <= 1.0
     assert result["rss_mib"]["peak"] >= result["rss_mib"]["start"] > 0
     assert result["init_model"].endswith("init.zip")
 

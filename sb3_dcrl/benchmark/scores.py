@@ -576,10 +576,44 @@ def plot_curves(config: ScoresConfig, results: Sequence[dict[str, Any]], path: s
     plt.close(fig)
 
 
+def stale_defaults(results: Sequence[dict[str, Any]]) -> list[str]:
+    """One line per in-package run whose recorded class defaults differ from the current code's.
+
+    Such a run is still reported (it finished, and its settings are stored with it), but it is not what the
+    current defaults would give; running the grid command again redoes it.
+    """
+    lines = []
+    current: dict[str, dict[str, Any]] = {}
+    for result in results:
+        algo = result["algo"]
+        if algo not in IN_PACKAGE_ALGORITHMS:
+            continue
+        class_name = IN_PACKAGE_ALGORITHMS[algo]["class"]
+        now = current.setdefault(class_name, constructor_defaults(class_name))
+        then = result.get("defaults", {})
+        changed = [f"{k} = {then[k]!r} (now {v!r})" for k, v in now.items() if k in then and then[k] != v]
+        missing = [k for k in now if k not in then]
+        if missing:
+            shown = ", ".join(missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
+            changed.append(f"not recorded: {shown}")
+        if changed:
+            lines.append(f"- {result['dataset']} {algorithm_label(algo)} seed {result['seed']}: " + "; ".join(changed))
+    return lines
+
+
 def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plot_name: str = "curves.png") -> str:
     """The report: budget, table, where DCRL loses and the curves, all from ``results``."""
     rows = summarize(results)
     losses = where_dcrl_loses(rows) or ["- nowhere in this table."]
+    stale = stale_defaults(results)
+    if stale:
+        stale = [
+            "",
+            "Runs made with other class defaults than the current code's (they are in the table; the grid command "
+            "redoes them):",
+            "",
+            *stale,
+        ]
     return "\n".join(
         [
             f"**Configuration `{config.name}`**: {config.steps:,} gradient steps per run, an evaluation every "
@@ -590,6 +624,7 @@ def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plo
             config.description,
             "",
             markdown_table(config, rows),
+            *stale,
             "",
             "Where DCRL loses (the better of DCRL-DFG and DCRL-DFI below another algorithm's mean):",
             "",

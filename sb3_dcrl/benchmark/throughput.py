@@ -58,9 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-lists", action="store_true", help="also measure DCRL_DFG without candidate lists (candidate_neighbours=0)"
     )
     parser.add_argument(
-        "--no-skip",
+        "--skip",
         action="store_true",
-        help="also measure DCRL_DFG searching every next-state query (skip_dominated_next_queries=False)",
+        help="also measure DCRL_DFG leaving out the dominated next-state searches (skip_dominated_next_queries=True)",
     )
     parser.add_argument("--model-kwargs", type=json.loads, default={}, help="JSON dict of extra DCRL_DFG arguments")
     parser.add_argument(
@@ -101,9 +101,9 @@ def main(args: argparse.Namespace) -> None:
     if args.no_lists:
         no_lists = {**kwargs, "candidate_neighbours": 0}
         variants["no_lists"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **no_lists)  # type: ignore[arg-type]
-    if args.no_skip:
-        no_skip = {**kwargs, "skip_dominated_next_queries": False}
-        variants["no_skip"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **no_skip)  # type: ignore[arg-type]
+    if args.skip:
+        skip = {**kwargs, "skip_dominated_next_queries": True}
+        variants["skip"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **skip)  # type: ignore[arg-type]
     if args.dfi:
         from sb3_dcrl import DCRL_DFI
 

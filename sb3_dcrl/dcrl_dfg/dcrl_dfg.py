@@ -93,7 +93,10 @@ class DCRL_DFG(OfflineAlgorithm):
         change the DFF target: ``h(s', a')`` enters it only through ``max(h(s', a'), max_j F_j_target(s', a'))``,
         ``h`` grows with the distance and the candidates bound the distance by ``U``, so when
         ``h(U) <= max_j F_j_target(s', a')`` the target is that max whatever the exact distance. The
-        targets are identical either way (tested); only the work changes
+        targets of a batch are identical either way (tested). The decision needs the target members at
+        ``s'`` when the queries are made, so with ``prefetch`` they come from the target networks one
+        update earlier. Off by default: on 1M hopper transitions it left out 22% of the next-state
+        searches and gained no time, and one toy-car run with it scored far lower (docs/benchmarks.md)
     :param candidate_neighbours: nearest dataset states kept per dataset state as candidates of the exact
         search; they certify most near-data queries without a KD-tree search (0: trajectory window only;
         ``None``: 32 for states of at most 17 dimensions, or with the full-scan search for datasets of at
@@ -140,7 +143,7 @@ class DCRL_DFG(OfflineAlgorithm):
         nn_action_weight: float = 0.0,
         normalize_states: bool = True,
         prefetch: bool = True,
-        skip_dominated_next_queries: bool = True,
+        skip_dominated_next_queries: bool = False,
         candidate_neighbours: int | None = None,
         neighbour_window: int = 2,
         search: SearchKind = "auto",
