@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import stat
 import sys
 
@@ -259,3 +260,23 @@ def test_a_peer_python_that_lacks_a_module_is_refused_before_training(tmp_path):
     fine.write_text("#!/bin/sh\nexit 0\n")
     fine.chmod(fine.stat().st_mode | stat.S_IEXEC)
     bs.check_peer_python(str(fine))
+
+
+def test_a_run_that_another_process_trains_is_skipped(tmp_path):
+    """Two grid processes never train the same run: the second sees the first's lock and skips it."""
+    import subprocess
+
+    folder = tmp_path / "run"
+    assert bs.claim_run(folder) is None
+    assert (folder / bs.LOCK_FILE).read_text() == str(os.getpid())
+    bs.release_run(folder)
+    assert not (folder / bs.LOCK_FILE).exists()
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        (folder / bs.LOCK_FILE).write_text(str(other.pid))
+        assert bs.claim_run(folder) == other.pid  # alive: not ours
+    finally:
+        other.kill()
+        other.wait()
+    assert bs.claim_run(folder) is None  # its process is gone: the stale lock is taken over
+    bs.release_run(folder)

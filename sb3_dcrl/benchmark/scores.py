@@ -391,6 +391,11 @@ def run_scores(
     with tqdm(total=len(todo) * config.steps, unit="step", disable=not progress or not todo, smoothing=0.05) as bar:
         for info, algo, seed, folder in todo:
             bar.set_description(f"{info.label} {algo} seed {seed}")
+            owner = claim_run(folder)
+            if owner is not None:
+                print(f"[scores] skipping {info.label} {algo} seed {seed}: process {owner} is running it")
+                bar.update(config.steps)
+                continue
             start = time.perf_counter()
             try:
                 if algo in peers.PEER_ALGORITHMS:
@@ -402,6 +407,8 @@ def run_scores(
                 failures.append(f"{info.label} {algo} seed {seed}: {error}")
                 print(f"[scores] FAILED {failures[-1]}")
                 continue
+            finally:
+                release_run(folder)
             settings = run_settings(config, info, algo, seed)
             peers.write_result(
                 folder,
@@ -415,6 +422,50 @@ def run_scores(
     if failures:
         print("[scores] failed runs:\n  " + "\n  ".join(failures))
     return collect_results(out, config)
+
+
+#: Marks a run folder while a process trains it: two processes on one run would mix their evaluations.
+LOCK_FILE = "running.lock"
+
+
+def claim_run(folder: Path) -> int | None:
+    """Take the run folder for this process; returns ``None`` when taken, else the pid that holds it.
+
+    A lock left by a process that no longer exists (killed, machine restarted) is taken over.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / LOCK_FILE
+    for _ in range(2):
+        try:
+            handle = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                owner = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                owner = 0
+            if owner > 0 and owner != os.getpid() and _process_exists(owner):
+                return owner
+            lock.unlink(missing_ok=True)  # stale: its process is gone
+            continue
+        with os.fdopen(handle, "w") as stream:
+            stream.write(str(os.getpid()))
+        return None
+    raise RuntimeError(f"could not take the lock {lock}")
+
+
+def release_run(folder: Path) -> None:
+    """Give the run folder back (see :func:`claim_run`)."""
+    (folder / LOCK_FILE).unlink(missing_ok=True)
+
+
+def _process_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # it exists, owned by someone else
+    return True
 
 
 # ---------------------------------------------------------------------------------------------- report
