@@ -598,9 +598,14 @@ def plot_curves(config: ScoresConfig, results: Sequence[dict[str, Any]], path: s
     import matplotlib.pyplot as plt
 
     datasets = list(dict.fromkeys(r["dataset"] for r in results))
-    fig, axes = plt.subplots(1, max(1, len(datasets)), figsize=(5.5 * max(1, len(datasets)), 4.8), squeeze=False)
+    # At most three panels per row: a row of nine is unreadable.
+    n_cols = min(3, max(1, len(datasets)))
+    n_rows = max(1, -(-len(datasets) // n_cols))
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(5.5 * n_cols, 4.2 * n_rows + 1.0), squeeze=False)
+    for ax in axes.flat[len(datasets) :]:
+        ax.set_visible(False)
     colors = plt.get_cmap("tab10")
-    for ax, dataset in zip(axes[0], datasets, strict=False):
+    for ax, dataset in zip(axes.flat, datasets, strict=False):
         for i, algo in enumerate(ALGORITHMS):
             runs = [r for r in results if r["dataset"] == dataset and r["algo"] == algo]
             if not runs:
@@ -617,11 +622,12 @@ def plot_curves(config: ScoresConfig, results: Sequence[dict[str, Any]], path: s
         ax.grid(alpha=0.3)
     # One legend under the panels: inside a panel it hides the curves.
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(4, max(1, len(labels))), fontsize=7, frameon=False)
+    fig.legend(handles, labels, loc="lower center", ncol=min(4, max(1, len(labels))), fontsize=9, frameon=False)
     fig.suptitle(
         f"{config.name}: {config.steps} steps, evaluation every {config.eval_every} ({config.eval_episodes} episodes)"
     )
-    fig.tight_layout(rect=(0.0, 0.12 + 0.03 * (len(labels) // 4), 1.0, 1.0))
+    legend_height = (0.12 + 0.03 * (len(labels) // 4)) / n_rows
+    fig.tight_layout(rect=(0.0, legend_height, 1.0, 1.0))
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
