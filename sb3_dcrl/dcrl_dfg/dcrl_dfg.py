@@ -300,7 +300,7 @@ class DCRL_DFG(OfflineAlgorithm):
         # terminations, whose next state is never bootstrapped from.
         outside = (~inside) & (batch.dones[:, 0] < 0.5)
         n_queries = int(inside.sum()) + int(outside.sum())
-        next_bounds = next_query.bound.copy()
+        next_bounds = next_query.bound  # the filtering below makes new arrays
         searched = np.ones(len(next_bounds), dtype=bool)
         if target_values is not None:
             searched, outside = self._undominated(target_values, inside, outside, next_query)

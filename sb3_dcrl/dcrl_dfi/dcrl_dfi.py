@@ -104,13 +104,11 @@ class DCRL_DFI(DCRL_DFG):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
-        if kwargs.get("nn_action_weight", 0.0) > 0:
-            raise ValueError("nn_action_weight (the PRDC ablation) is a DCRL_DFG option; DCRL_DFI does not use it.")
-        if kwargs.pop("skip_dominated_next_queries", False):
-            raise ValueError(
-                "skip_dominated_next_queries is a DCRL_DFG option: DCRL_DFI's two-level DFF targets search every "
-                "next-state query."
-            )
+        # The PRDC ablation's term and the next-state shortcut are DCRL_DFG's alone (DCRL_DFI's two-level
+        # DFF targets search every next-state query).
+        for name, fixed in self.fixed_arguments.items():
+            if kwargs.pop(name, fixed) != fixed:
+                raise ValueError(f"{name} is a DCRL_DFG option; DCRL_DFI does not use it (it stays {fixed!r}).")
         if epsilon2 is not None and kwargs.get("epsilon") is not None and not kwargs["epsilon"] < epsilon2:
             raise ValueError(f"epsilon1 must be < epsilon2, got epsilon={kwargs['epsilon']} and epsilon2={epsilon2}.")
         if epsilon2 is None and not epsilon2_scale > 1.0:
@@ -152,8 +150,8 @@ class DCRL_DFI(DCRL_DFG):
             env,
             dataset=dataset,
             policy_kwargs=policy_kwargs,
-            skip_dominated_next_queries=False,
             _init_setup_model=_init_setup_model,
+            **self.fixed_arguments,
             **kwargs,
         )
 
