@@ -8,7 +8,7 @@ the steps of ``predict`` are inside it:
    models trained by RL-Zoo with ``normalize: true``;
 2. the policy's own observation normalisation (DCRL policies hold the dataset mean and std as
    buffers of their features extractor);
-3. the deterministic actor;
+3. the deterministic actor (alone: the critics and target networks are left out);
 4. action scaling from the ``[-1, 1]`` squashed output to the action space's bounds (or
    clipping to them for policies without squashing), as SB3's ``predict`` does.
 
@@ -16,7 +16,7 @@ The onboard code needs only PyTorch (``torch.jit.load``) or an ONNX runtime, not
 
     from sb3_dcrl.export import export_policy
     export_policy(model, "go1_policy.pt")                     # TorchScript
-    export_policy(model, "go1_policy.onnx", format="onnx")    # needs `pip install onnx`
+    export_policy(model, "go1_policy.onnx")                   # ONNX, needs `pip install onnx`
 
     policy = torch.jit.load("go1_policy.pt")
     action = policy(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1))[0].numpy()
@@ -92,6 +92,40 @@ class ExportedPolicy(nn.Module):
         return th.max(th.min(actions, self.action_high), self.action_low)
 
 
+#: file suffixes of each export format
+SUFFIXES: dict[str, tuple[str, ...]] = {"torchscript": (".pt", ".pth"), "onnx": (".onnx",)}
+
+
+def _format_of(path: Path, format: str | None) -> ExportFormat:
+    """The export format of ``path``: from its suffix, checked against ``format`` when given."""
+    if format is not None and format not in SUFFIXES:
+        raise ValueError(f"Unknown export format '{format}': use 'torchscript' or 'onnx'.")
+    suffix = path.suffix.lower()
+    by_suffix = next((name for name, suffixes in SUFFIXES.items() if suffix in suffixes), None)
+    if by_suffix is None:
+        raise ValueError(f"Unknown export suffix '{path.suffix}' of {path}: use .pt or .pth (TorchScript) or .onnx (ONNX).")
+    if format is not None and format != by_suffix:
+        raise ValueError(f"{path} has a suffix of {by_suffix}, but format='{format}': use a suffix of {SUFFIXES[format]}.")
+    return by_suffix  # type: ignore[return-value]
+
+
+def actor_only_copy(policy: BasePolicy) -> BasePolicy:
+    """A CPU copy of ``policy`` in evaluation mode, without gradients, holding only the networks that act.
+
+    For a policy with an ``actor`` (SB3's TD3 and SAC policies, the DCRL policies) every other
+    sub-module (``actor_target``, ``critic``, ``critic_target``) is dropped: ``_predict`` uses the
+    actor alone. Other policies (e.g. PPO's ``ActorCriticPolicy``) are copied whole. The policy
+    given is left as it is.
+    """
+    policy = copy.deepcopy(policy).cpu()
+    policy.set_training_mode(False)
+    policy.requires_grad_(False)
+    if isinstance(getattr(policy, "actor", None), nn.Module):
+        for name in [name for name in policy._modules if name != "actor"]:
+            delattr(policy, name)
+    return policy
+
+
 def export_policy(
     model: BaseAlgorithm | BasePolicy,
     path: str | os.PathLike,
@@ -101,27 +135,25 @@ def export_policy(
 ) -> Path:
     """Write ``model``'s deterministic policy, normalisation and action scaling included, to ``path``.
 
+    Only the networks that act are written: for SB3's actor-critic off-policy policies (TD3, SAC,
+    the DCRL policies) the ``actor``, without ``actor_target``, the critics and their targets.
+
     :param model: a trained SB3 / sb3_dcrl model (or its policy) with Box spaces
-    :param path: output file; ``.onnx`` selects ONNX when ``format`` is not given, anything else TorchScript
-    :param format: ``"torchscript"`` or ``"onnx"``
+    :param path: output file: ``.pt`` or ``.pth`` for TorchScript, ``.onnx`` for ONNX; the suffix
+        selects the format when ``format`` is not given, and any other suffix is refused
+    :param format: ``"torchscript"`` or ``"onnx"`` (must agree with the suffix)
     :param vec_normalize: the ``VecNormalize`` wrapper the model was trained with, if any
     :param opset_version: ONNX opset
     :return: the written path
+    :raises ValueError: for an unknown format or suffix, or a suffix of the other format
     :raises ImportError: for ONNX without the ``onnx`` package
     """
     path = Path(path)
-    if format is None:
-        format = "onnx" if path.suffix == ".onnx" else "torchscript"
-    if format not in ("torchscript", "onnx"):
-        raise ValueError(f"Unknown export format '{format}': use 'torchscript' or 'onnx'.")
+    format = _format_of(path, format)
     policy = model.policy if isinstance(model, BaseAlgorithm) else model
     if not isinstance(policy, BasePolicy):
         raise TypeError(f"export_policy() needs an SB3 model or policy, got {type(model).__name__}.")
-    # A CPU copy in eval mode: the model itself stays where and as it is.
-    policy = copy.deepcopy(policy).cpu()
-    policy.set_training_mode(False)
-    policy.requires_grad_(False)
-    module = ExportedPolicy(policy, vec_normalize)
+    module = ExportedPolicy(actor_only_copy(policy), vec_normalize)
     example = th.zeros((1, *module.obs_shape), dtype=th.float32)
     path.parent.mkdir(parents=True, exist_ok=True)
     with th.no_grad():

@@ -70,6 +70,43 @@ def test_bad_format_and_missing_onnx(tmp_path, pendulum_data, pendulum_env) -> N
             export_policy(model, tmp_path / "x.onnx")
 
 
+@pytest.mark.parametrize("algo", ["DCRL_DFG", "TD3", "SAC"])
+def test_torchscript_holds_the_actor_alone(tmp_path, pendulum_data, pendulum_env, algo) -> None:
+    if algo == "DCRL_DFG":
+        model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
+    else:
+        model = {"TD3": TD3, "SAC": SAC}[algo]("MlpPolicy", pendulum_env, policy_kwargs={"net_arch": [32, 32]}, seed=0)
+    exported = load_exported(export_policy(model, tmp_path / "policy.pt"))
+    names = [name for name, _ in exported.named_parameters()]
+    assert names and all(name.startswith("policy.actor.") for name in names), names
+    assert sum(p.numel() for p in exported.parameters()) == sum(p.numel() for p in model.policy.actor.parameters())
+    # Only the actor's buffers besides the module's own (action bounds, VecNormalize statistics).
+    assert not [name for name, _ in exported.named_buffers() if "critic" in name or "target" in name]
+    full = sum(p.numel() for p in model.policy.parameters())
+    assert sum(p.numel() for p in exported.parameters()) < full / 2
+    # The model keeps all its networks.
+    assert {"actor", "critic", "critic_target"} <= {name for name, _ in model.policy.named_children()}
+    obs = np.random.default_rng(1).uniform(-1.0, 1.0, (17, 3)).astype(np.float32)
+    _check_same_actions(model, exported, obs)
+
+
+@pytest.mark.parametrize(
+    ("name", "format", "message"),
+    [
+        ("x.tflite", None, "Unknown export suffix '.tflite'"),
+        ("x", None, "Unknown export suffix ''"),
+        ("x.tflite", "torchscript", "Unknown export suffix '.tflite'"),
+        ("x.onnx", "torchscript", "suffix of onnx, but format='torchscript'"),
+        ("x.pt", "onnx", "suffix of torchscript, but format='onnx'"),
+    ],
+)
+def test_unknown_or_mismatched_suffix_is_refused(tmp_path, pendulum_data, pendulum_env, name, format, message) -> None:
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
+    with pytest.raises(ValueError, match=message):
+        export_policy(model, tmp_path / name, format=format)
+    assert not (tmp_path / name).exists()
+
+
 @pytest.mark.skipif(importlib.util.find_spec("onnxruntime") is None, reason="onnx / onnxruntime not installed")
 def test_onnx_matches_predict(tmp_path, pendulum_data, pendulum_env) -> None:
     import onnxruntime
