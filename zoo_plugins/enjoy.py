@@ -8,11 +8,12 @@ Takes every argument of ``python -m rl_zoo3.enjoy``. The trained zip is loaded w
 
 from __future__ import annotations
 
-from zoo_plugins import register
+from zoo_plugins import register, require_zoo_extra
 
 
 def main() -> None:
     """Register the algorithms, then run rl-zoo3's ``enjoy()``."""
+    require_zoo_extra("python -m zoo_plugins.enjoy")
     register()
     import rl_zoo3.enjoy
 

@@ -4,6 +4,8 @@ rl-zoo3 assumes that training steps the environment. For an offline algorithm
 (:class:`~sb3_dcrl.common.offline.OfflineAlgorithm`) this subclass changes what breaks, and
 nothing for online algorithms:
 
+- without ``--conf-file``, the package's own yml file of the algorithm is read
+  (:func:`zoo_plugins.default_conf_file`), not rl-zoo3's (which has no entry for it);
 - the yml entry must name ``dataset:`` (a registered name, a path or ``minari:<id>``), which
   reaches the constructor as that string; a missing dataset stops the run before any log folder
   is made, with the registry's error (it names the command that creates the file);
@@ -20,6 +22,7 @@ nothing for online algorithms:
 
 from __future__ import annotations
 
+import inspect
 import os
 from typing import Any
 
@@ -31,6 +34,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_dcrl.common.offline import OfflineAlgorithm
 from sb3_dcrl.datasets.loaders import load_dataset
 from sb3_dcrl.datasets.registry import registered_datasets, resolve_registered
+from zoo_plugins import ALGO_CLASSES, default_conf_file
 
 #: yml keys that need a stepped environment (or a replay buffer filled by it), with the reason.
 ONLINE_ONLY_KEYS = {
@@ -96,6 +100,10 @@ class OfflineExperimentManager(ExperimentManager):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.offline = is_offline(self.algo)
+        config = inspect.signature(ExperimentManager.__init__).bind(self, *args, **kwargs).arguments.get("config")
+        if not config and self.algo in ALGO_CLASSES:
+            # rl-zoo3 would read rl_zoo3/hyperparams/<algo>.yml, which has no entry for our algorithms.
+            self.config = str(default_conf_file(self.algo))
 
     def _entry_name(self) -> str:
         overrides = " and --hyperparams" if self.custom_hyperparams else ""
