@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+import io
+import pathlib
 import sys
 import time
 from collections import defaultdict
@@ -310,3 +312,38 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
                 f"has {int(np.prod(self.action_space.shape))}."
             )
         return th.as_tensor(self.policy.scale_action(actions), device=self.device)
+
+    # ------------------------------------------------------------------------------------------ loading
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfOfflineAlgorithm],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        safe: bool = False,
+        **kwargs: Any,
+    ) -> SelfOfflineAlgorithm:
+        """SB3's ``load``; with ``safe=True``, without unpickling anything from the file.
+
+        SB3's plain load unpickles parts of the zip (a crafted file runs code). ``safe=True`` rebuilds
+        them from the JSON stored beside them and from ``env`` (:mod:`sb3_dcrl.common.save_util`) and
+        raises :class:`~sb3_dcrl.common.save_util.UnsafeLoadError` for a file it cannot rebuild that way.
+
+        :param safe: never unpickle (see above); the other arguments are SB3's
+        """
+        if safe:
+            from sb3_dcrl.common.save_util import safe_custom_objects
+
+            custom_objects = safe_custom_objects(cls, path, env=env, custom_objects=custom_objects)  # type: ignore[arg-type]
+        return super().load(  # type: ignore[return-value]
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
