@@ -301,17 +301,54 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------------------------------ helpers
     def _obs_tensor(self, observation: np.ndarray) -> th.Tensor:
-        return self.policy.obs_as_tensor(observation)  # type: ignore[attr-defined,no-any-return]
+        """A ``(n, *obs_shape)`` tensor of one observation or a batch of them.
+
+        Like ``predict()``, refuses a shape that is neither the observation space's nor a batch of
+        it; unlike it, also refuses NaN and inf (a feasibility value of NaN would read as neither
+        feasible nor infeasible).
+
+        :param observation: shape ``obs_shape`` or ``(n, *obs_shape)``
+        :return: the observations as a float tensor on the model's device
+        :raises ValueError: for a wrong shape or a non-finite value
+        """
+        obs = np.asarray(observation, dtype=np.float32)
+        shape = tuple(self.observation_space.shape or ())
+        if obs.shape != shape and obs.shape[1:] != shape:
+            raise ValueError(
+                f"Unexpected observation shape {obs.shape}: the observation space has shape {shape}; "
+                f"pass {shape} or (n, {', '.join(map(str, shape))})."
+            )
+        if not np.isfinite(obs).all():
+            row = int(np.flatnonzero(~np.isfinite(obs.reshape(-1, int(np.prod(shape)))).all(axis=1))[0])
+            raise ValueError(f"observations contain NaN or inf (row {row}).")
+        return self.policy.obs_as_tensor(obs)  # type: ignore[attr-defined,no-any-return]
 
     def _scaled_action_tensor(self, actions: np.ndarray, n: int) -> th.Tensor:
+        """The ``(n, action_dim)`` actions (env units) scaled to ``[-1, 1]``, one per observation.
+
+        :param actions: shape ``(n, *action_shape)`` (or ``action_shape`` when ``n == 1``; ``(n,)``
+            for a one-dimensional action space)
+        :param n: the number of observations
+        :return: the scaled actions as a float tensor on the model's device
+        :raises ValueError: for a wrong shape or a non-finite value
+        """
         assert isinstance(self.action_space, spaces.Box)
-        actions = np.asarray(actions, dtype=np.float32).reshape(n, -1)
-        if actions.shape[1] != int(np.prod(self.action_space.shape)):
+        action_shape = tuple(self.action_space.shape)
+        action_dim = int(np.prod(action_shape))
+        actions = np.asarray(actions, dtype=np.float32)
+        if actions.shape == action_shape or (action_dim == 1 and actions.shape == (n,)):
+            actions = actions.reshape(-1, action_dim)
+        if actions.ndim < 2 or actions.shape[1:] not in (action_shape, (action_dim,)):
+            dim = actions.shape[-1] if actions.ndim else 0
             raise ValueError(
-                f"actions have dimension {actions.shape[1]}, the action space {self.action_space.shape} "
-                f"has {int(np.prod(self.action_space.shape))}."
+                f"actions have dimension {dim} (shape {actions.shape}), the action space {action_shape} has {action_dim}."
             )
-        return th.as_tensor(self.policy.scale_action(actions), device=self.device)
+        if len(actions) != n:
+            raise ValueError(f"{len(actions)} actions for {n} observations: pass one action per observation.")
+        if not np.isfinite(actions).all():
+            row = int(np.flatnonzero(~np.isfinite(actions.reshape(n, -1)).all(axis=1))[0])
+            raise ValueError(f"actions contain NaN or inf (row {row}).")
+        return th.as_tensor(self.policy.scale_action(actions.reshape(n, action_dim)), device=self.device)
 
     # ------------------------------------------------------------------------------------------ loading
     @classmethod
