@@ -36,7 +36,15 @@ DEFAULT_DATASETS = {"ToyCarTracking-v0": "toycar-p50"}
 
 #: Exceptions that mean a bad input where the command builds the environment, the dataset and the
 #: model (SB3 asserts on unsupported spaces); elsewhere they propagate with their traceback.
-USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, TypeError, KeyError, OSError, ImportError, AssertionError, gym.error.Error)
+USER_ERRORS: tuple[type[BaseException], ...] = (
+    ValueError,
+    TypeError,
+    KeyError,
+    OSError,
+    ImportError,
+    AssertionError,
+    gym.error.Error,
+)
 
 
 class UserError(Exception):
@@ -66,7 +74,7 @@ def _json_object(text: str) -> dict[str, Any]:
     except json.JSONDecodeError as exc:
         raise argparse.ArgumentTypeError(f"not valid JSON ({exc}): {text!r}") from None
     if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f'expected a JSON object such as \'{{"beta": 1.0}}\', got {text!r}')
+        raise argparse.ArgumentTypeError(f"expected a JSON object such as '{{\"beta\": 1.0}}', got {text!r}")
     return value
 
 
@@ -89,9 +97,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--steps", type=_positive_int, default=10_000, help="gradient steps")
     parser.add_argument("--eval-episodes", type=_positive_int, default=10)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--threads", type=_positive_int, default=1, help="torch threads (1 is fastest on 2 cores, see docs)"
-    )
+    parser.add_argument("--threads", type=_positive_int, default=1, help="torch threads (1 is fastest on 2 cores, see docs)")
     parser.add_argument(
         "--save",
         type=Path,
