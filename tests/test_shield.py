@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -183,3 +185,20 @@ def test_shielded_policy_with_evaluate_policy(model) -> None:
     action, _ = single.predict(np.zeros(3, dtype=np.float32))
     assert action.shape == (1,)
     np.testing.assert_allclose(action, model.predict(np.zeros(3, dtype=np.float32), deterministic=True)[0])
+
+
+def test_benchmark_experiment_writes_its_table(tmp_path) -> None:
+    from sb3_dcrl.benchmark.__main__ import EXPERIMENTS
+    from sb3_dcrl.benchmark.shield import cli
+
+    assert EXPERIMENTS["shield"] == "sb3_dcrl.benchmark.shield:cli"
+    cli(["toycar", "--methods", "BC", "--steps", "20", "--episodes", "2", "--max-episode-steps", "15", "--out", str(tmp_path)])
+    results = json.loads((tmp_path / "metrics.json").read_text())["results"]["BC"]
+    assert set(results) == {"monitor", "project"}
+    for mode in results:
+        assert len(results[mode]["episodes"]) == 2
+    monitor = [e["ood_rate"] for e in results["monitor"]["episodes"]]
+    policy_rate = [e["proposed_ood_rate"] for e in results["monitor"]["episodes"]]
+    assert monitor == policy_rate  # monitor mode changes nothing
+    text = (tmp_path / "metrics.md").read_text()
+    assert "| BC | project |" in text and "n = 2 episodes" in text

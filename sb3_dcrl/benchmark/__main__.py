@@ -19,6 +19,7 @@ EXPERIMENTS: dict[str, str] = {
     "toycar-dff-gamma": "sb3_dcrl.benchmark.dff_gamma:cli",
     "scores": "sb3_dcrl.benchmark.scores:cli",
     "go1": "sb3_dcrl.benchmark.go1:cli",
+    "shield": "sb3_dcrl.benchmark.shield:cli",
     "dff-diagnostics": "sb3_dcrl.benchmark.dff_diagnostics:cli",
 }
 
