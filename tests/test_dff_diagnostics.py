@@ -172,7 +172,7 @@ def test_run_writes_json_report_and_plot(pendulum_data, tmp_path):
     assert 0.0 <= row["ood_rate"] <= 1.0 and row["lambda"] == 0.0  # the PRDC ablation keeps lambda at 0
     assert saved["config"]["variants"]["prdc"]["nn_action_weight"] == 1.0
     text = (out / "dff_diagnostics.md").read_text()
-    assert "## At step 12" in text and "| prdc | 1 |" in text and "raw-space NN distance" in text
+    assert "**At step 12**" in text and "| prdc | 1 |" in text and "raw-space NN distance" in text
 
 
 def test_benchmark_lists_the_experiment(capsys):
@@ -185,3 +185,25 @@ def test_observation_bounds_only_when_finite():
     assert dd._observation_bounds(gym.make("Pendulum-v1")) is not None
     assert dd._observation_bounds(gym.make("MountainCarContinuous-v0")) is not None
     assert dd._observation_bounds(gym.make("Hopper-v5")) is None
+
+
+def test_report_only_rewrites_from_the_json(pendulum_data, tmp_path, capsys):
+    out = tmp_path / "diag"
+    dd.run(
+        pendulum_data,
+        "Pendulum-v1",
+        {"prdc": dd.BUILTIN_VARIANTS["prdc"]},
+        seeds=[1],
+        steps=4,
+        every=4,
+        n_states=40,
+        out=out,
+        progress_bar=False,
+    )
+    (out / "dff_diagnostics.md").unlink()
+    (out / "dff_diagnostics.png").unlink()
+    dd.cli(["--report-only", "--out", str(out)])
+    assert "| prdc | 1 |" in (out / "dff_diagnostics.md").read_text() and (out / "dff_diagnostics.png").is_file()
+    assert "**At step 4**" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no results"):
+        dd.cli(["--report-only", "--out", str(tmp_path / "none")])

@@ -569,7 +569,7 @@ def report(results: dict[str, Any]) -> str:
     variants, steps = _variants(results), _steps(results)
     final = max(steps)
     lines = [
-        f"# DFF diagnostics: `{cfg['dataset']}` ({cfg['env_id']}, {cfg['transitions']} transitions)",
+        f"**DFF diagnostics: `{cfg['dataset']}`** ({cfg['env_id']}, {cfg['transitions']} transitions).",
         "",
         f"{cfg['steps']} gradient steps, diagnostics every {cfg['every']}, seeds {cfg['seeds']}; "
         f"{cfg['n_states']} held dataset states (pairs seed {cfg['pairs_seed']}); "
@@ -587,7 +587,7 @@ def report(results: dict[str, Any]) -> str:
         lines.append(f"| {family} | {c['n']} | {c['id']} | {c['ood']} | {c['dropped']} |")
     lines += [
         "",
-        f"## At step {final} (mean ± std over seeds)",
+        f"**At step {final}** (mean ± std over seeds, n seeds):",
         "",
         "| variant | n | " + " | ".join(TABLE_METRICS.values()) + " |",
         "|---|---:|" + "---:|" * len(TABLE_METRICS),
@@ -615,7 +615,7 @@ def report(results: dict[str, Any]) -> str:
         lines.append(f"| {variant} | {n} | " + " | ".join(_cell(_values(results, variant, k, final)) for k in keys) + " |")
     lines += [
         "",
-        "## Curves (mean ± std over seeds)",
+        "**Curves** (mean ± std over seeds):",
         "",
         "| step | variant | " + " | ".join(CURVE_METRICS.values()) + " |",
         "|---:|---|" + "---:|" * len(CURVE_METRICS),
@@ -679,6 +679,19 @@ def write_outputs(results: dict[str, Any], out: str | Path) -> dict[str, Path]:
     return paths
 
 
+def load_results(path: str | Path) -> dict[str, Any]:
+    """Read a ``dff_diagnostics.json`` back (``null`` metrics become ``nan``)."""
+
+    def restore(row: dict[str, Any]) -> dict[str, Any]:
+        return {k: float("nan") if v is None else v for k, v in row.items()}
+
+    results: dict[str, Any] = json.loads(Path(path).read_text())
+    results["reference"] = {name: restore(values) for name, values in results["reference"].items()}
+    for run_record in results["runs"]:
+        run_record["rows"] = [restore(row) for row in run_record["rows"]]
+    return results
+
+
 def _nan_to_none(value: Any) -> Any:
     if isinstance(value, float) and not np.isfinite(value):
         return None
@@ -720,7 +733,18 @@ def cli(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--out", default="runs/dff_diagnostics", help="output folder")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--report-only", action="store_true", help="rewrite the report and plot of --out from its JSON, train nothing"
+    )
     args = parser.parse_args(argv)
+    if args.report_only:
+        path = Path(args.out) / "dff_diagnostics.json"
+        if not path.is_file():
+            raise SystemExit(f"--report-only: no results at '{path}'.")
+        results = load_results(path)
+        write_outputs(results, args.out)
+        print(report(results))
+        return
     try:
         variants = choose_variants(args.variants, args.variant)
     except ValueError as error:
