@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_dcrl.benchmark.learning_check import rollout_dataset
-from sb3_dcrl.datasets import OfflineDataset
+from sb3_dcrl.datasets import OfflineDataset, collect_dataset
 
 th.set_num_threads(1)
 
@@ -21,9 +20,13 @@ def pendulum_dataset(n_episodes: int = 10, noise: float = 0.5, seed: int = 0, ma
         angle, velocity = np.arctan2(obs[1], obs[0]), obs[2]
         return float(np.clip(-2.0 * angle - 0.5 * velocity + rng.normal(0.0, noise), -2.0, 2.0))
 
-    env = gym.make("Pendulum-v1", max_episode_steps=max_steps)
-    seeds = [seed * 1000 + episode for episode in range(n_episodes)]
-    return rollout_dataset(env, action_fn, seeds, {"env_id": "Pendulum-v1", "source": "noisy PD controller (tests)"})
+    return collect_dataset(
+        gym.make("Pendulum-v1", max_episode_steps=max_steps),
+        lambda obs, episodes: np.array([[action_fn(int(episodes[0]), obs[0])]], dtype=np.float32),
+        n_episodes=n_episodes,
+        reset_seed=lambda slot, episode: seed * 1000 + episode,
+        metadata={"env_id": "Pendulum-v1", "source": "noisy PD controller (tests)"},
+    )
 
 
 @pytest.fixture(scope="session")

@@ -85,7 +85,7 @@ def test_run_composition_reuses_finished_runs(tmp_path, monkeypatch):
         calls.append(kwargs)
         return {**kwargs, "dataset": "toycar-p10", "success_rate": 1.0}
 
-    monkeypatch.setattr(bt, "_run_case", fake)
+    monkeypatch.setattr(bt.composition, "_run_case", fake)
     results = tmp_path / "runs.jsonl"
     first = bt.run_composition([0.1], [True], [0, 1], ["bc"], steps=10, results=results)
     second = bt.run_composition([0.1], [True], [0, 1, 2], ["bc"], steps=10, results=results)

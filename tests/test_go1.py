@@ -272,7 +272,7 @@ def test_datasets_cli_makes_go1_data_with_the_scripted_trot(tmp_path, capsys) ->
     np.testing.assert_array_equal(data.actions, expected.actions)
     assert "sb3_dcrl.datasets make" in data.metadata["command"]
     assert main(["make", "--env", "Go1-v0", "--kind", "medium-replay", "--out", str(tmp_path / "x.hdf5")]) != 0
-    assert "Go1 datasets come in kinds" in capsys.readouterr().err
+    assert "Go1-v0 datasets come in kinds" in capsys.readouterr().err
 
 
 RENDER_SCRIPT = textwrap.dedent(

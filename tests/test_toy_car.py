@@ -14,6 +14,7 @@ from stable_baselines3.common.env_checker import check_env
 import sb3_dcrl  # noqa: F401  (registers the env)
 from sb3_dcrl.datasets import load_dataset, registered_datasets
 from sb3_dcrl.envs import toy_car as tc
+from sb3_dcrl.envs.toy_car.dynamics import _wrap
 
 CONFIG = tc.ToyCarConfig()
 S_GOAL = tc.ReferencePath(CONFIG).s_goal
@@ -131,7 +132,7 @@ def test_frenet_dynamics_match_a_world_frame_bicycle():
         heading += v * math.tan(action[0, 1] * cfg.max_steer) / cfg.wheelbase * cfg.dt
     fx, fy, fh = (float(a[0]) for a in path.world_pose(state[:, 0], state[:, 1], state[:, 2]))
     assert math.hypot(fx - x, fy - y) < 0.02
-    assert abs(tc._wrap(np.array(fh - heading))) < 0.02
+    assert abs(_wrap(np.array(fh - heading))) < 0.02
 
 
 def test_scripted_expert_reaches_the_goal_in_lane():

@@ -34,13 +34,12 @@ TRAIN_STEPS, EVAL_FREQ, SAVE_FREQ, EVAL_EPISODES = 300, 100, 150, 3
 ENJOY_WITHOUT_DATASET = """
 import sys
 import sb3_dcrl.common.offline as offline
-import sb3_dcrl.datasets.loaders as loaders
 import sb3_dcrl.datasets.registry as registry
 
 def refuse(*args, **kwargs):
     raise AssertionError("enjoy tried to load a dataset or build its replay buffer")
 
-loaders.load_dataset = registry.resolve_registered = refuse
+registry.load_dataset = registry.resolve_registered = refuse
 offline.load_dataset = offline.DatasetConstraint = offline.DatasetConstraintReplayBuffer = refuse
 from zoo_plugins.enjoy import main
 

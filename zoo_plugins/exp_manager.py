@@ -32,8 +32,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_dcrl.common.offline import OfflineAlgorithm
-from sb3_dcrl.datasets.loaders import load_dataset
-from sb3_dcrl.datasets.registry import registered_datasets, resolve_registered
+from sb3_dcrl.datasets.registry import load_dataset, registered_datasets, resolve_registered
 from zoo_plugins import ALGO_CLASSES, default_conf_file
 
 #: yml keys that need a stepped environment (or a replay buffer filled by it), with the reason.

@@ -22,7 +22,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 
-from sb3_dcrl.datasets.loaders import load_dataset
+from sb3_dcrl.datasets.registry import load_dataset
 
 ALGORITHMS = ("dcrl_dfg", "dcrl_dfi")
 

@@ -23,10 +23,10 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3.common.utils import set_random_seed
-from tqdm.auto import tqdm
 
 from sb3_dcrl.common.dynamics import EnsembleDynamicsModel
-from sb3_dcrl.datasets import OfflineDataset, load_dataset, save_hdf5, save_npz
+from sb3_dcrl.datasets import OfflineDataset, collect_dataset, load_dataset, save_file
+from sb3_dcrl.datasets.generate import load_sb3_model
 
 
 class LinearSystem:
@@ -99,56 +99,43 @@ def collect(
     policy_path: str | None,
     noise: float,
     seed: int,
-    policy_algo: str = "sac",
+    policy_algo: str | None = None,
     progress_bar: bool = True,
 ) -> OfflineDataset:
     """Collect ``n_transitions`` from ``env_id`` with an SB3 policy plus N(0, noise²) action noise.
 
     :param env_id: gymnasium id
     :param n_transitions: number of transitions
-    :param policy_path: SB3 zip (SAC, TD3, ...) loaded with ``stable_baselines3``; uniform random actions when ``None``
+    :param policy_path: SB3 / sb3-contrib zip; uniform random actions when ``None``
     :param noise: standard deviation of the Gaussian noise added to the policy's actions (action units)
     :param seed: seed of the environment and the noise
-    :param policy_algo: the ``stable_baselines3`` algorithm class of ``policy_path`` (``"sac"``, ``"td3"``, ...)
+    :param policy_algo: the algorithm of ``policy_path`` (``"sac"``, ``"a2c"``, ...), detected from the zip when None
     :param progress_bar: show a progress bar
     """
     env = gym.make(env_id)
     policy = None
     if policy_path is not None:
-        import stable_baselines3
-
-        algo_class = getattr(stable_baselines3, policy_algo.upper(), None)
-        if algo_class is None:
-            raise ValueError(f"Unknown stable_baselines3 algorithm '{policy_algo}' for the behavior policy.")
-        policy = algo_class.load(policy_path, device="cpu")
+        policy = load_sb3_model(policy_path, policy_algo)
     rng = np.random.default_rng(seed)
     if not isinstance(env.action_space, gym.spaces.Box):
         raise TypeError(f"{env_id} has a {type(env.action_space).__name__} action space; a Box is needed.")
     low, high = env.action_space.low, env.action_space.high
-    fields: dict[str, list[Any]] = {k: [] for k in ("obs", "act", "rew", "next", "term", "trunc")}
-    obs, _ = env.reset(seed=seed)
     env.action_space.seed(seed)
-    for _ in tqdm(range(n_transitions), desc=f"Collecting {env_id}", disable=not progress_bar):
+
+    def act(obs: np.ndarray, episodes: np.ndarray) -> np.ndarray:
         if policy is None:
-            action = env.action_space.sample()
-        else:
-            action, _ = policy.predict(obs, deterministic=True)
-            action = np.clip(action + noise * rng.normal(size=action.shape), low, high)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        for key, value in zip(fields, (obs, action, reward, next_obs, terminated, truncated), strict=True):
-            fields[key].append(value)
-        obs = next_obs
-        if terminated or truncated:
-            obs, _ = env.reset()
-    env.close()
-    return OfflineDataset(
-        observations=np.array(fields["obs"]),
-        actions=np.array(fields["act"]),
-        rewards=np.array(fields["rew"]),
-        next_observations=np.array(fields["next"]),
-        terminals=np.array(fields["term"]),
-        timeouts=np.array(fields["trunc"]),
+            return env.action_space.sample()[None]
+        action, _ = policy.predict(obs[0], deterministic=True)
+        return np.clip(action + noise * rng.normal(size=action.shape), low, high)[None]
+
+    return collect_dataset(
+        env,
+        act,
+        n_transitions,
+        seed=seed,
         metadata={"env_id": env_id, "source": "sb3_dcrl.benchmark.dynamics_fit", "behavior_policy": policy_path},
+        progress_bar=progress_bar,
+        desc=f"Collecting {env_id}",
     )
 
 
@@ -210,7 +197,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--dataset", help="dataset to fit (path or registered name); collected when omitted")
     parser.add_argument("--env-id", default="Hopper-v5", help="environment (termination rule, collection)")
     parser.add_argument("--policy", help="SB3 zip used as behavior policy when collecting")
-    parser.add_argument("--policy-algo", default="sac", help="stable_baselines3 algorithm of --policy")
+    parser.add_argument("--policy-algo", default=None, help="algorithm of --policy (SAC, A2C, ...); detected by default")
     parser.add_argument("--noise", type=float, default=0.2, help="action noise std when collecting")
     parser.add_argument("--n-transitions", type=int, default=50_000, help="transitions to collect")
     parser.add_argument("--save-dataset", help="write the collected dataset to this .hdf5/.npz path")
@@ -240,8 +227,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"Collected {dataset} in {time.perf_counter() - start:.1f} s")
         env_id = args.env_id
         if args.save_dataset:
-            save = save_npz if args.save_dataset.endswith(".npz") else save_hdf5
-            save(dataset, args.save_dataset, overwrite=True)
+            save_file(dataset, args.save_dataset, overwrite=True)
     if args.subset is not None:
         dataset = dataset.subset(slice(0, args.subset))
     result["env_id"] = env_id

@@ -16,7 +16,6 @@ import argparse
 import csv
 import json
 import time
-from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import gymnasium as gym
@@ -26,8 +25,9 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 
 from sb3_dcrl.benchmark.bc import BehaviorCloning
-from sb3_dcrl.datasets.loaders import load_dataset
+from sb3_dcrl.datasets.collect import collect_dataset
 from sb3_dcrl.datasets.offline import OfflineDataset
+from sb3_dcrl.datasets.registry import load_dataset
 
 
 def swing_up_action(obs: np.ndarray) -> float:
@@ -37,31 +37,6 @@ def swing_up_action(obs: np.ndarray) -> float:
         return float(np.clip(-12.0 * angle - 2.5 * velocity, -2.0, 2.0))
     energy = 0.5 * velocity**2 + 15.0 * np.cos(angle)  # 15 = 3g / 2l: upright at rest
     return float(np.clip((15.0 - energy) * np.sign(velocity), -2.0, 2.0))
-
-
-def rollout_dataset(
-    env: gym.Env, action_fn: Callable[[int, np.ndarray], float | np.ndarray], episode_seeds: Sequence[int], metadata: dict
-) -> OfflineDataset:
-    """Run one episode per reset seed with ``action_fn(episode, obs)`` and store its transitions."""
-    rows: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "next", "term", "trunc")}
-    for episode, episode_seed in enumerate(episode_seeds):
-        obs, _ = env.reset(seed=int(episode_seed))
-        done = False
-        while not done:
-            action = np.asarray(action_fn(episode, obs), dtype=np.float32).reshape(env.action_space.shape)
-            next_obs, reward, terminated, truncated, _ = env.step(action)
-            for key, value in zip(rows, (obs, action, reward, next_obs, terminated, truncated)):
-                rows[key].append(value)
-            obs, done = next_obs, terminated or truncated
-    return OfflineDataset(
-        np.array(rows["obs"]),
-        np.array(rows["act"]),
-        np.array(rows["rew"]),
-        np.array(rows["next"]),
-        np.array(rows["term"]),
-        np.array(rows["trunc"]),
-        metadata=metadata,
-    )
 
 
 def pendulum_mixed_dataset(
@@ -77,8 +52,13 @@ def pendulum_mixed_dataset(
         return float(rng.uniform(-2.0, 2.0))
 
     source = f"{n_expert} swing-up episodes (noise {noise}) + {n_episodes - n_expert} uniform random"
-    seeds = [seed * 10_000 + episode for episode in range(n_episodes)]
-    return rollout_dataset(gym.make("Pendulum-v1"), action_fn, seeds, {"env_id": "Pendulum-v1", "source": source})
+    return collect_dataset(
+        gym.make("Pendulum-v1"),
+        lambda obs, episodes: np.array([[action_fn(int(episodes[0]), obs[0])]], dtype=np.float32),
+        n_episodes=n_episodes,
+        reset_seed=lambda slot, episode: seed * 10_000 + episode,
+        metadata={"env_id": "Pendulum-v1", "source": source},
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -30,7 +30,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import configure
 
 from sb3_dcrl.benchmark.peers import rss_mib
-from sb3_dcrl.datasets.loaders import load_dataset
+from sb3_dcrl.datasets.registry import load_dataset
 from sb3_dcrl.datasets.offline import OfflineDataset
 
 

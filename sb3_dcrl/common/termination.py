@@ -1,4 +1,4 @@
-"""Task termination functions for model rollouts (DESIGN.md §3, DCRL-DFI).
+"""Task termination functions for the model rollouts of DCRL-DFI (``docs/design.md``).
 
 A learned dynamics model predicts the next state and the reward but not whether the episode
 ends; like MBPO and MOPO, the termination is computed from the predicted next state with the
@@ -11,7 +11,9 @@ default arguments (``exclude_current_positions_from_observation=True``, so the x
 for Ant the y position too, are not in the observation and ``obs[0]`` is the torso height).
 Time-limit truncations are not terminations and are never reported here.
 
-The package's own environments (toy car, Go1) add theirs with :func:`register_termination_fn`.
+The package's own environments add theirs with :func:`register_termination_fn` when
+:mod:`sb3_dcrl.envs` is imported (``import sb3_dcrl`` does it); this module imports nothing above
+:mod:`sb3_dcrl.common`.
 """
 
 from __future__ import annotations
@@ -107,9 +109,6 @@ def termination_fn(env_id: str | None) -> TerminationFn:
     if env_id is None:
         return never_terminate
     if env_id not in _TERMINATION_FNS:
-        # The package's own envs register their rules when their module is imported.
-        _import_package_envs()
-    if env_id not in _TERMINATION_FNS:
         warnings.warn(
             f"No termination function is registered for '{env_id}': model rollouts will never terminate. "
             f"Known: {registered_termination_fns()}. Use register_termination_fn() to add one.",
@@ -117,17 +116,6 @@ def termination_fn(env_id: str | None) -> TerminationFn:
         )
         return never_terminate
     return _TERMINATION_FNS[env_id]
-
-
-def _import_package_envs() -> None:
-    import importlib
-
-    for module in ("sb3_dcrl.envs.toy_car", "sb3_dcrl.envs.go1"):
-        try:
-            importlib.import_module(module)
-        except ImportError:
-            # Not built yet, or an optional dependency (Go1) is missing.
-            pass
 
 
 def _check_batch(array: np.ndarray, name: str, dims: tuple[int, ...]) -> np.ndarray:

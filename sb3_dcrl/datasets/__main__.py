@@ -3,9 +3,11 @@
 Examples::
 
     python -m sb3_dcrl.datasets make --env Hopper-v5 --kind medium --policy sac_hopper.zip \\
-        --transitions 20000 --out /tmp/h.hdf5
+        --transitions 20000 --out hopper-medium.hdf5
+    python -m sb3_dcrl.datasets make --env Hopper-v5 --kind medium --policy a2c_hopper.zip --policy-algo A2C \\
+        --transitions 20000 --out hopper-a2c.hdf5
     python -m sb3_dcrl.datasets list
-    python -m sb3_dcrl.datasets info /tmp/h.hdf5
+    python -m sb3_dcrl.datasets info hopper-medium.hdf5
 """
 
 from __future__ import annotations
@@ -19,7 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from sb3_dcrl.datasets.generate import KINDS, make_dataset
+from sb3_dcrl.datasets.generate import KINDS, algorithm_names, complete_episode_returns, make_dataset
+from sb3_dcrl.datasets.loaders import save_file, with_dataset_suffix
+from sb3_dcrl.datasets.minari_io import minari_dataset_exists, save_minari
+from sb3_dcrl.datasets.offline import OfflineDataset
+from sb3_dcrl.datasets.registry import data_dir, dataset_maker, load_dataset, registered_datasets
+from sb3_dcrl.datasets.scores import normalized_score
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,13 +40,23 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--env", required=True, help="Gymnasium id, e.g. Hopper-v5")
     make.add_argument("--kind", required=True, choices=KINDS, help="dataset kind (D4RL recipe)")
     make.add_argument("--policy", help="behavior policy: SB3 zip (medium policy for medium-replay / medium-expert)")
+    make.add_argument(
+        "--policy-algo",
+        type=str.upper,
+        choices=[name.upper() for name in algorithm_names()],
+        metavar="ALGO",
+        help=f"algorithm that saved --policy ({', '.join(algorithm_names())}); detected from the zip by default",
+    )
     make.add_argument("--obs-norm", help="observation normalisation .npz of --policy (ARS agents)")
     make.add_argument("--expert-policy", help="expert policy zip for --kind medium-expert")
+    make.add_argument("--expert-policy-algo", type=str.upper, metavar="ALGO", help="algorithm that saved --expert-policy")
     make.add_argument("--expert-obs-norm", help="observation normalisation .npz of --expert-policy")
     make.add_argument("--transitions", type=int, default=1_000_000, help="number of transitions (default 1M)")
     make.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     make.add_argument(
-        "--out", required=True, help="output path (.hdf5 / .h5 / .npz), or a Minari dataset id with --format minari"
+        "--out",
+        required=True,
+        help="output path (.hdf5 / .h5 / .npz; a bare name gets .hdf5), or a Minari dataset id with --format minari",
     )
     make.add_argument(
         "--format", choices=("hdf5", "npz", "minari"), default=None, help="output format (default: from --out's suffix, hdf5)"
@@ -75,36 +92,34 @@ def build_parser() -> argparse.ArgumentParser:
 def _output_format(out: str, fmt: str | None) -> str:
     if fmt is not None:
         return fmt
-    suffix = Path(out).suffix.lower()
-    return "npz" if suffix == ".npz" else "hdf5"
+    return "npz" if Path(out).suffix.lower() == ".npz" else "hdf5"
 
 
 def cmd_make(args: argparse.Namespace, argv: Sequence[str]) -> int:
     """Build a dataset and write it; refuses an existing output without ``--overwrite``."""
     import torch as th
 
-    from sb3_dcrl.datasets.loaders import save_hdf5, save_npz
-
-    # Measured on the 2-core project machine: a 64-step SAC update took 18 s with 2 threads, 1 s with 1.
-    th.set_num_threads(args.torch_threads)
+    th.set_num_threads(args.torch_threads)  # small networks: one thread is fastest (docs/datasets.md)
     fmt = _output_format(args.out, args.format)
     # Check the destination before spending minutes on rollouts.
+    out: str | Path = args.out
     if fmt == "minari":
-        from sb3_dcrl.datasets.minari_io import minari_dataset_exists
-
         if minari_dataset_exists(args.out) and not args.overwrite:
             raise FileExistsError(f"Minari dataset '{args.out}' already exists; pass --overwrite to replace it.")
-    elif Path(args.out).exists() and not args.overwrite:
-        raise FileExistsError(f"'{args.out}' already exists; pass --overwrite to replace it.")
-    if args.env.startswith("Go1") and args.policy is None:
-        # The Go1 family's behaviour is the scripted trot (its noise level sets the kind), as a
-        # robot's stock controller would give; a policy zip still takes the generic path below.
-        from sb3_dcrl.envs.go1.datasets import DATASET_KINDS, generate_go1_dataset
-
-        if args.kind not in DATASET_KINDS:
-            raise ValueError(f"Go1 datasets come in kinds {', '.join(DATASET_KINDS)}; got '{args.kind}'.")
-        print(f"{args.env}: the scripted trot controller makes the '{args.kind}' data (no --policy given)")
-        data = generate_go1_dataset(args.env, args.kind, args.transitions, args.seed, progress_bar=not args.no_progress)
+    else:
+        out, note = with_dataset_suffix(args.out, fmt)
+        if note is not None:
+            print(note)
+        if out.exists() and not args.overwrite:
+            raise FileExistsError(f"'{out}' already exists; pass --overwrite to replace it.")
+    maker = dataset_maker(args.env)
+    if maker is not None and args.policy is None:
+        # The env's scripted behaviour (e.g. Go1's trot), as a robot's stock controller would give;
+        # a policy zip still takes the generic path below.
+        if args.kind not in maker.kinds:
+            raise ValueError(f"{args.env} datasets come in kinds {', '.join(maker.kinds)}; got '{args.kind}'.")
+        print(f"{args.env}: {maker.description} makes the '{args.kind}' data (no --policy given)")
+        data = maker.maker(args.env, args.kind, args.transitions, args.seed, not args.no_progress)
     else:
         data = make_dataset(
             args.env,
@@ -123,25 +138,21 @@ def cmd_make(args: argparse.Namespace, argv: Sequence[str]) -> int:
             learning_starts=args.learning_starts,
             progress_bar=not args.no_progress,
             time_limit_s=None if args.time_limit is None else 60.0 * args.time_limit,
+            policy_algo=args.policy_algo,
+            expert_policy_algo=args.expert_policy_algo,
         )
     data.metadata["command"] = "python -m sb3_dcrl.datasets " + " ".join(shlex.quote(a) for a in argv)
     if fmt == "minari":
-        from sb3_dcrl.datasets.minari_io import save_minari
-
         save_minari(data, args.out, overwrite=args.overwrite)
-    elif fmt == "npz":
-        save_npz(data, args.out, overwrite=args.overwrite)
     else:
-        save_hdf5(data, args.out, overwrite=args.overwrite)
-    print(f"Wrote {args.out}")
+        save_file(data, out, overwrite=args.overwrite)
+    print(f"Wrote {out}")
     print(describe(data))
     return 0
 
 
 def cmd_list() -> int:
     """Print each registered name, its file and whether it exists."""
-    from sb3_dcrl.datasets.registry import data_dir, registered_datasets
-
     entries = registered_datasets()
     print(f"Dataset folder: {data_dir()} (set $SB3_DCRL_DATA to change it)")
     width = max((len(name) for name in entries), default=4)
@@ -155,13 +166,8 @@ def cmd_list() -> int:
     return 0
 
 
-def describe(data: object) -> str:
+def describe(data: OfflineDataset) -> str:
     """Human-readable statistics of an :class:`~sb3_dcrl.datasets.OfflineDataset`."""
-    from sb3_dcrl.datasets.generate import complete_episode_returns
-    from sb3_dcrl.datasets.offline import OfflineDataset
-    from sb3_dcrl.datasets.scores import normalized_score
-
-    assert isinstance(data, OfflineDataset)
     meta = data.metadata
     returns = complete_episode_returns(data)
     lines = [
@@ -191,13 +197,8 @@ MARKDOWN_HEADER = (
 )
 
 
-def markdown_row(name: str, data: object) -> str:
+def markdown_row(name: str, data: OfflineDataset) -> str:
     """One row of the docs' dataset table: statistics over complete episodes, D4RL-normalised mean."""
-    from sb3_dcrl.datasets.generate import complete_episode_returns
-    from sb3_dcrl.datasets.offline import OfflineDataset
-    from sb3_dcrl.datasets.scores import normalized_score
-
-    assert isinstance(data, OfflineDataset)
     returns = complete_episode_returns(data)
     try:
         score = f"{normalized_score(str(data.metadata.get('env_id', name)), float(np.mean(returns)), data.metadata):.1f}"
@@ -209,8 +210,6 @@ def markdown_row(name: str, data: object) -> str:
 
 def cmd_info(args: argparse.Namespace) -> int:
     """Print the statistics (and optionally the metadata) of each dataset."""
-    from sb3_dcrl.datasets.loaders import load_dataset
-
     if args.markdown:
         print(MARKDOWN_HEADER)
     for spec in args.spec:

@@ -1,4 +1,4 @@
-"""Build D4RL-style offline datasets on the Gymnasium MuJoCo tasks (DESIGN.md §5).
+"""Build D4RL-style offline datasets on the Gymnasium MuJoCo tasks (``docs/datasets.md``).
 
 The recipe follows D4RL (Fu et al., 2020, "D4RL: Datasets for Deep Data-Driven Reinforcement
 Learning", §5 and appendix C):
@@ -14,16 +14,13 @@ Behavior policies are Stable-Baselines3 zips given by path (``ARS`` policies may
 observation normalisation they were trained with, an ``.npz`` holding ``mean``, ``var``,
 ``clip_obs`` and ``epsilon``). Without a policy the tool trains a SAC agent itself (slow on CPU).
 
-Rollouts run ``n_envs`` copies of the environment side by side so that the policy network sees a
-batch of observations per call; episodes are written one after another (D4RL layout), so a
-dataset is a sequence of contiguous episodes.
+Rollouts (:func:`~sb3_dcrl.datasets.collect.collect_dataset`) run ``n_envs`` copies of the
+environment side by side so that the policy network sees a batch of observations per call;
+episodes are written one after another (D4RL layout).
 
-Sampling of the behavior policy: by default its **deterministic** action, with no added noise.
-The behavior policies' published returns are those of the deterministic policy, and measured
-here (Hopper-v5, 20k transitions, commands in ``docs/datasets.md``) sampling SAC's own Gaussian
-raises the mean return of the "medium" SAC policy from 1195 to 1615, while Gaussian noise of
-std 0.1 (half action ranges) cuts the "expert" ARS policy from 3293 to 1701: either would move
-a dataset off its level.
+Sampling of the behavior policy: by default its **deterministic** action, with no added noise,
+since the behavior policies' published returns are those of the deterministic policy and either
+sampling or noise moves a dataset off its level (measured in ``docs/datasets.md``).
 ``deterministic=False`` samples a stochastic policy (SAC, TQC, PPO) as D4RL's SAC behavior
 policies did; ``noise_std`` adds clipped Gaussian noise, in units of half the action range.
 """
@@ -44,8 +41,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from tqdm.auto import tqdm
 
+from sb3_dcrl.datasets.collect import collect_dataset
 from sb3_dcrl.datasets.offline import DatasetError, OfflineDataset
 
 #: Dataset kinds, as in D4RL.
@@ -79,10 +76,24 @@ class BehaviorPolicy:
     description: dict[str, Any]
 
 
+#: Keys of the zip's ``data`` JSON that only one of the on-policy algorithms stores (they share
+#: the policy module ``stable_baselines3.common.policies``), tried in order.
+_ON_POLICY_KEYS = (("cg_max_steps", "TRPO"), ("n_epochs", "PPO"), ("n_steps", "A2C"))
+
+
+def algorithm_names() -> list[str]:
+    """The algorithm names :func:`load_sb3_model` accepts (``--policy-algo``)."""
+    return sorted(name for _, name in _ALGO_BY_POLICY_MODULE.values())
+
+
 def detect_algorithm(path: str | os.PathLike) -> str:
     """Name of the SB3 / sb3-contrib algorithm that saved the zip at ``path`` (e.g. ``"SAC"``).
 
-    SB3 stores the policy class in the zip's ``data`` JSON; its module names the algorithm.
+    SB3 stores the policy class in the zip's ``data`` JSON; its module names most algorithms.
+    A2C, PPO and TRPO share ``stable_baselines3.common.policies`` and are told apart by the
+    hyperparameters each stores (``cg_max_steps``: TRPO, ``n_epochs``: PPO, otherwise A2C).
+
+    :raises DatasetError: not a model zip, or an algorithm it cannot tell (pass ``algo`` then)
     """
     path = Path(path)
     try:
@@ -94,23 +105,31 @@ def detect_algorithm(path: str | os.PathLike) -> str:
     for prefix, (_, name) in _ALGO_BY_POLICY_MODULE.items():
         if module.startswith(prefix):
             return name
+    if module == "stable_baselines3.common.policies":
+        for key, name in _ON_POLICY_KEYS:
+            if key in data:
+                return name
     raise DatasetError(
         f"Cannot tell which algorithm saved '{path}' (policy module '{module}'); "
-        f"supported: {sorted(name for _, name in _ALGO_BY_POLICY_MODULE.values())}."
+        f"name it with --policy-algo (Python: policy_algo=), one of {algorithm_names()}."
     )
 
 
 def load_sb3_model(path: str | os.PathLike, algo: str | None = None) -> Any:
-    """Load an SB3 / sb3-contrib model zip on the CPU, detecting its algorithm when ``algo`` is None."""
+    """Load an SB3 / sb3-contrib model zip on the CPU.
+
+    :param path: the zip
+    :param algo: the algorithm that saved it (case-insensitive, see :func:`algorithm_names`);
+        detected with :func:`detect_algorithm` when None
+    """
     path = Path(path).expanduser()
     if not path.is_file():
         raise FileNotFoundError(f"Behavior policy not found: '{path}'.")
+    if algo is not None and algo.upper() not in {name.upper() for name in algorithm_names()}:
+        raise DatasetError(f"Unknown algorithm '{algo}' for '{path}'; choose one of {algorithm_names()}.")
     algo = algo or detect_algorithm(path)
-    for module_name, name in _ALGO_BY_POLICY_MODULE.values():
-        if name.upper() == algo.upper():
-            cls = getattr(importlib.import_module(module_name), name)
-            return cls.load(path, device="cpu")
-    raise DatasetError(f"Unknown algorithm '{algo}' for '{path}'.")
+    module_name, name = next(entry for entry in _ALGO_BY_POLICY_MODULE.values() if entry[1].upper() == algo.upper())
+    return getattr(importlib.import_module(module_name), name).load(path, device="cpu")
 
 
 def load_obs_norm(path: str | os.PathLike) -> Callable[[np.ndarray], np.ndarray]:
@@ -167,6 +186,7 @@ def make_behavior_policy(
     noise_std: float | None = None,
     seed: int = 0,
     path: str | os.PathLike | None = None,
+    algo: str | None = None,
 ) -> BehaviorPolicy:
     """Wrap an SB3 model (or a path to its zip) as a batched :class:`BehaviorPolicy` for ``env``.
 
@@ -179,10 +199,11 @@ def make_behavior_policy(
         default ``0`` (see the module docstring)
     :param seed: seed of the policy's sampling and of the noise
     :param path: where the model came from (for the metadata)
+    :param algo: the algorithm of a zip path, see :func:`load_sb3_model` (detected when None)
     """
     if isinstance(model, (str, os.PathLike)):
         path = model
-        model = load_sb3_model(model)
+        model = load_sb3_model(model, algo)
     algo = type(model).__name__
     check_policy_spaces(model, env, name=f"behavior policy '{path or algo}'")
     if deterministic is None:
@@ -243,10 +264,9 @@ def collect_transitions(
 ) -> OfflineDataset:
     """Roll out ``policy`` in ``n_envs`` copies of ``env_id`` and return exactly ``n_transitions``.
 
-    Episodes are stored contiguously, in the order they finish. The collection stops once the
-    finished episodes hold ``n_transitions``; the last episode is cut to fit and its last step
-    marked a time-out (as D4RL's final episode, which also stops at the transition budget).
-    Episodes still running at that point are discarded.
+    :func:`~sb3_dcrl.datasets.collect.collect_dataset` with a transition budget: episodes are
+    stored in the order they finish, the last one is cut to fit and ends with a time-out (as
+    D4RL's final episode), episodes still running at that point are dropped.
 
     :param env_id: Gymnasium id
     :param policy: the behavior policy, or a function of the env that builds it
@@ -261,70 +281,18 @@ def collect_transitions(
     """
     if n_transitions < 1:
         raise ValueError(f"n_transitions must be >= 1, got {n_transitions}.")
-    env_kwargs = dict(env_kwargs or {})
-    vec_env = gym.vector.SyncVectorEnv(
-        [lambda: gym.make(env_id, **env_kwargs) for _ in range(n_envs)],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    envs = [gym.make(env_id, **(env_kwargs or {})) for _ in range(n_envs)]
+    behavior = policy if isinstance(policy, BehaviorPolicy) else policy(envs[0])
+    return collect_dataset(
+        envs,
+        lambda obs, episodes: behavior.act(obs),
+        n_transitions,
+        seed=seed,
+        metadata={"env_id": env_id, "behavior_policy": behavior.description},
+        progress_bar=progress_bar,
+        desc=desc or env_id,
+        time_limit_s=time_limit_s,
     )
-    if not isinstance(policy, BehaviorPolicy):
-        policy = policy(vec_env.envs[0])
-    obs, _ = vec_env.reset(seed=[seed + i for i in range(n_envs)])
-    # One list of per-step tuples per running episode, then finished episodes in order.
-    running: list[list[tuple[np.ndarray, ...]]] = [[] for _ in range(n_envs)]
-    finished: list[dict[str, np.ndarray]] = []
-    stored = 0
-    last_cut = False
-    time_limit_hit = False
-    deadline = None if time_limit_s is None else time.perf_counter() + time_limit_s
-    bar = tqdm(total=n_transitions, desc=desc or env_id, unit="step", disable=not progress_bar, smoothing=0.05)
-    try:
-        while stored < n_transitions:
-            actions = policy.act(np.asarray(obs))
-            next_obs, rewards, terminations, truncations, infos = vec_env.step(actions)
-            real_next = np.array(next_obs, copy=True)
-            if "_final_obs" in infos:
-                for j in np.flatnonzero(infos["_final_obs"]):
-                    real_next[j] = infos["final_obs"][j]
-            for i in range(n_envs):
-                running[i].append((obs[i], actions[i], rewards[i], real_next[i], terminations[i], truncations[i]))
-                if terminations[i] or truncations[i]:
-                    episode = _stack_episode(running[i])
-                    running[i] = []
-                    take = min(len(episode["rewards"]), n_transitions - stored)
-                    if take < len(episode["rewards"]):
-                        episode = {key: value[:take] for key, value in episode.items()}
-                        episode["timeouts"][-1] = not episode["terminals"][-1]
-                        last_cut = True
-                    finished.append(episode)
-                    stored += take
-                    bar.update(take)
-                    if stored >= n_transitions:
-                        break
-            obs = next_obs
-            if deadline is not None and stored < n_transitions and time.perf_counter() > deadline and finished:
-                time_limit_hit = True
-                break
-    finally:
-        bar.close()
-        vec_env.close()
-    arrays = {key: np.concatenate([episode[key] for episode in finished]) for key in finished[0]}
-    metadata = {"env_id": env_id, "behavior_policy": policy.description, "last_episode_cut": last_cut}
-    if time_limit_hit:
-        metadata["time_limit_hit"] = True
-    return OfflineDataset(**arrays, metadata=metadata)
-
-
-def _stack_episode(steps: list[tuple[np.ndarray, ...]]) -> dict[str, np.ndarray]:
-    obs, actions, rewards, next_obs, terminals, timeouts = zip(*steps, strict=True)
-    return {
-        "observations": np.asarray(obs, dtype=np.float32),
-        "actions": np.asarray(actions, dtype=np.float32),
-        "rewards": np.asarray(rewards, dtype=np.float32),
-        "next_observations": np.asarray(next_obs, dtype=np.float32),
-        "terminals": np.asarray(terminals, dtype=bool),
-        # A step that both terminates and truncates is a termination (no bootstrapping).
-        "timeouts": np.asarray(timeouts, dtype=bool) & ~np.asarray(terminals, dtype=bool),
-    }
 
 
 def complete_episode_returns(dataset: OfflineDataset) -> np.ndarray:
@@ -449,9 +417,10 @@ def _policy_for(
     deterministic: bool | None,
     noise_std: float | None,
     seed: int,
+    algo: str | None = None,
 ) -> Callable[[gym.Env], BehaviorPolicy]:
     def build(env: gym.Env) -> BehaviorPolicy:
-        return make_behavior_policy(policy, env, obs_norm, deterministic, noise_std, seed=seed)
+        return make_behavior_policy(policy, env, obs_norm, deterministic, noise_std, seed=seed, algo=algo)
 
     return build
 
@@ -482,6 +451,8 @@ def make_dataset(
     progress_bar: bool = True,
     env_kwargs: dict[str, Any] | None = None,
     time_limit_s: float | None = None,
+    policy_algo: str | None = None,
+    expert_policy_algo: str | None = None,
 ) -> OfflineDataset:
     """Build a D4RL-style dataset of kind ``kind`` for ``env_id``.
 
@@ -507,6 +478,8 @@ def make_dataset(
     :param progress_bar: show progress bars
     :param env_kwargs: passed to ``gym.make``
     :param time_limit_s: per rollout, stop after this many seconds with what was collected
+    :param policy_algo: algorithm of the ``policy`` zip (e.g. ``"A2C"``), detected when None
+    :param expert_policy_algo: algorithm of the ``expert_policy`` zip, detected when None
     :return: the dataset, with metadata (kind, env id, behavior policy, return statistics,
         reference scores, versions, build time)
     """
@@ -531,14 +504,14 @@ def make_dataset(
             policy, _, training = train_sac(
                 env_id, train_steps, level, seed=seed, learning_starts=learning_starts, progress_bar=progress_bar
             )
-        build = _policy_for(env_id, policy, obs_norm, deterministic, noise_std, seed)
+        build = _policy_for(env_id, policy, obs_norm, deterministic, noise_std, seed, policy_algo)
         data = collect_transitions(env_id, build, n_transitions, seed, desc=f"{env_id} {kind}", **common)
     elif kind == "medium-replay":
         policy_stats = None
         if target_return is None and policy is not None:
             probe = collect_transitions(
                 env_id,
-                _policy_for(env_id, policy, obs_norm, deterministic, noise_std, seed + 20_000),
+                _policy_for(env_id, policy, obs_norm, deterministic, noise_std, seed + 20_000, policy_algo),
                 10_000,
                 seed + 20_000,
                 desc=f"{env_id} medium level",
@@ -568,8 +541,17 @@ def make_dataset(
             "env_kwargs": env_kwargs,
             "time_limit_s": time_limit_s,
         }
-        medium = make_dataset(env_id, "medium", policy, obs_norm, half, seed, **shared)
-        expert = make_dataset(env_id, "expert", expert_policy, expert_obs_norm, n_transitions - half, seed + 1, **shared)
+        medium = make_dataset(env_id, "medium", policy, obs_norm, half, seed, policy_algo=policy_algo, **shared)
+        expert = make_dataset(
+            env_id,
+            "expert",
+            expert_policy,
+            expert_obs_norm,
+            n_transitions - half,
+            seed + 1,
+            policy_algo=expert_policy_algo,
+            **shared,
+        )
         data = OfflineDataset.concatenate([medium, expert], metadata={"env_id": env_id})
         data.metadata["behavior_policy"] = {
             "medium": medium.metadata["behavior_policy"],

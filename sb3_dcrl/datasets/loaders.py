@@ -1,49 +1,25 @@
-"""Reading and writing :class:`OfflineDataset` files: D4RL HDF5 layout, ``.npz`` and local Minari datasets.
+"""Dataset files: the D4RL HDF5 layout and ``.npz``.
 
-``load_dataset(spec)`` is the one entry point: ``spec`` is an :class:`OfflineDataset`, a path
-(``.hdf5``/``.h5``/``.npz``), ``"minari:<dataset_id>"`` or a registered name (see
-:mod:`sb3_dcrl.datasets.registry`).
+These read and write one format each; :func:`sb3_dcrl.datasets.load_dataset` picks the reader
+from a path's suffix (and also resolves ``minari:<id>`` and registered names).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sb3_dcrl.datasets.offline import FIELDS, DatasetError, OfflineDataset
+from sb3_dcrl.datasets.atomic import atomic_path
+from sb3_dcrl.datasets.offline import FIELDS, DatasetError, OfflineDataset, _jsonable
 
 HDF5_SUFFIXES = (".hdf5", ".h5")
-
-
-def load_dataset(spec: OfflineDataset | str | os.PathLike, **kwargs: Any) -> OfflineDataset:
-    """Load a dataset from an :class:`OfflineDataset`, a file path, ``"minari:<id>"`` or a registered name.
-
-    :param spec: what to load
-    :param kwargs: passed to the loader (for example ``derive_next_observations`` for HDF5)
-    :return: the dataset
-    """
-    if isinstance(spec, OfflineDataset):
-        return spec
-    if not isinstance(spec, (str, os.PathLike)):
-        raise TypeError(f"Cannot load a dataset from {type(spec).__name__}: pass an OfflineDataset, a path or a name.")
-    text = os.fspath(spec)
-    if text.startswith("minari:"):
-        from sb3_dcrl.datasets.minari_io import load_minari
-
-        return load_minari(text[len("minari:") :], **kwargs)
-    path = Path(text).expanduser()
-    suffix = path.suffix.lower()
-    if suffix in HDF5_SUFFIXES or suffix == ".npz":
-        if not path.is_file():
-            raise FileNotFoundError(f"Dataset file not found: '{path}'.")
-        return load_hdf5(path, **kwargs) if suffix in HDF5_SUFFIXES else load_npz(path)
-    from sb3_dcrl.datasets.registry import resolve_registered
-
-    return resolve_registered(text)
+#: Suffixes of the files :func:`sb3_dcrl.datasets.load_dataset` reads.
+FILE_SUFFIXES = (*HDF5_SUFFIXES, ".npz")
 
 
 # ---------------------------------------------------------------------------------------------- HDF5
@@ -64,17 +40,21 @@ def load_hdf5(path: str | os.PathLike, derive_next_observations: bool | None = N
     import h5py
 
     path = Path(path)
-    with h5py.File(path, "r") as f:
-        missing = [key for key in ("observations", "actions", "rewards", "terminals") if key not in f]
-        if missing:
-            raise DatasetError(f"HDF5 file '{path}' lacks the required key(s) {missing} (D4RL layout expected).")
-        arrays = {key: f[key][()] for key in ("observations", "actions", "rewards", "terminals")}
-        n = len(arrays["observations"])
-        arrays["timeouts"] = f["timeouts"][()] if "timeouts" in f else np.zeros(n, dtype=bool)
-        has_next = "next_observations" in f
-        if has_next:
-            arrays["next_observations"] = f["next_observations"][()]
-        metadata = _read_hdf5_metadata(f)
+    try:
+        with h5py.File(path, "r") as f:
+            missing = [key for key in ("observations", "actions", "rewards", "terminals") if key not in f]
+            if missing:
+                raise DatasetError(f"HDF5 file '{path}' lacks the required key(s) {missing} (D4RL layout expected).")
+            arrays = {key: f[key][()] for key in ("observations", "actions", "rewards", "terminals")}
+            n = len(arrays["observations"])
+            arrays["timeouts"] = f["timeouts"][()] if "timeouts" in f else np.zeros(n, dtype=bool)
+            has_next = "next_observations" in f
+            if has_next:
+                arrays["next_observations"] = f["next_observations"][()]
+            metadata = _read_hdf5_metadata(f)
+    except (OSError, KeyError, json.JSONDecodeError) as exc:
+        # h5py's messages name neither the file nor the likely cause.
+        raise _unreadable(path, "HDF5", exc) from exc
     for key in ("actions", "rewards", "terminals", "timeouts"):
         if len(arrays[key]) != n:
             raise DatasetError(f"Length mismatch in '{path}': '{key}' has {len(arrays[key])} entries, 'observations' {n}.")
@@ -156,17 +136,11 @@ def save_hdf5(dataset: OfflineDataset, path: str | os.PathLike, overwrite: bool 
 
     path = Path(path)
     _check_writable(path, overwrite)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with h5py.File(tmp, "w") as f:
-            for name in FIELDS:
-                f.create_dataset(name, data=getattr(dataset, name), compression=None)
-            group = f.create_group("metadata")
-            group.attrs["json"] = json.dumps(_jsonable(dataset.metadata))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        for name in FIELDS:
+            f.create_dataset(name, data=getattr(dataset, name), compression=None)
+        group = f.create_group("metadata")
+        group.attrs["json"] = json.dumps(_jsonable(dataset.metadata))
     return path
 
 
@@ -175,15 +149,20 @@ def load_npz(path: str | os.PathLike) -> OfflineDataset:
     """Load a ``.npz`` file holding the six arrays of :data:`FIELDS` (``timeouts`` optional)
     and optionally a JSON string ``metadata``."""
     path = Path(path)
-    with np.load(path, allow_pickle=False) as data:
-        keys = set(data.files)
-        missing = [key for key in FIELDS if key not in keys and key != "timeouts"]
-        if missing:
-            raise DatasetError(f"NPZ file '{path}' lacks the required key(s) {missing}.")
-        arrays = {key: data[key] for key in FIELDS if key in keys}
-        if "timeouts" not in arrays:
-            arrays["timeouts"] = np.zeros(len(arrays["observations"]), dtype=bool)
-        metadata = json.loads(str(data["metadata"])) if "metadata" in keys else {}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            keys = set(data.files)
+            missing = [key for key in FIELDS if key not in keys and key != "timeouts"]
+            if missing:
+                raise DatasetError(f"NPZ file '{path}' lacks the required key(s) {missing}.")
+            arrays = {key: data[key] for key in FIELDS if key in keys}
+            if "timeouts" not in arrays:
+                arrays["timeouts"] = np.zeros(len(arrays["observations"]), dtype=bool)
+            metadata = json.loads(str(data["metadata"])) if "metadata" in keys else {}
+    except DatasetError:
+        raise
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:  # ValueError: not a zip, numpy tries pickle
+        raise _unreadable(path, "NPZ", exc) from exc
     metadata.setdefault("source", str(path))
     return OfflineDataset(**arrays, metadata=metadata)
 
@@ -192,15 +171,42 @@ def save_npz(dataset: OfflineDataset, path: str | os.PathLike, overwrite: bool =
     """Write ``dataset`` as an uncompressed ``.npz`` file, atomically."""
     path = Path(path)
     _check_writable(path, overwrite)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
-    try:
-        arrays: dict[str, Any] = {**dataset.to_dict(), "metadata": np.array(json.dumps(_jsonable(dataset.metadata)))}
+    arrays: dict[str, Any] = {**dataset.to_dict(), "metadata": np.array(json.dumps(_jsonable(dataset.metadata)))}
+    with atomic_path(path, suffix=".npz") as tmp:
         np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
+
+
+# ---------------------------------------------------------------------------------------------- by suffix
+def with_dataset_suffix(path: str | os.PathLike, fmt: str = "hdf5") -> tuple[Path, str | None]:
+    """``path`` with the suffix the loaders read: a path without one gets ``.<fmt>``.
+
+    :param path: an output path
+    :param fmt: ``"hdf5"`` or ``"npz"``, the suffix added to a bare name
+    :return: the path and a note saying what was added (None when nothing was)
+    :raises ValueError: a suffix the loaders do not read (``.txt``), or one that contradicts ``fmt``
+    """
+    path = Path(path).expanduser()
+    suffix = path.suffix.lower()
+    if not suffix:
+        new = path.with_name(f"{path.name}.{fmt}")
+        return new, f"'{path}' has no suffix: writing '{new}' (load_dataset reads a file by its suffix)"
+    if suffix not in FILE_SUFFIXES:
+        raise ValueError(f"'{path}' ends in '{path.suffix}'; a dataset file ends in {', '.join(FILE_SUFFIXES)}.")
+    if (suffix == ".npz") != (fmt == "npz"):
+        raise ValueError(f"'{path}' ends in '{path.suffix}' but the format is {fmt}.")
+    return path, None
+
+
+def save_file(dataset: OfflineDataset, path: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Write ``dataset`` with :func:`save_hdf5` or :func:`save_npz`, by the suffix of ``path``.
+
+    :raises ValueError: a suffix other than ``.hdf5``, ``.h5`` and ``.npz``
+    """
+    path = Path(path)
+    if path.suffix.lower() not in FILE_SUFFIXES:
+        raise ValueError(f"'{path}' ends in '{path.suffix}'; a dataset file ends in {', '.join(FILE_SUFFIXES)}.")
+    return (save_npz if path.suffix.lower() == ".npz" else save_hdf5)(dataset, path, overwrite=overwrite)
 
 
 # ---------------------------------------------------------------------------------------------- utils
@@ -210,15 +216,11 @@ def _check_writable(path: Path, overwrite: bool) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, (str, int, float, bool)) or value is None:
-        return value
-    return str(value)
+def _unreadable(path: Path, kind: str, exc: Exception) -> Exception:
+    """The error for a file that cannot be opened or read as ``kind``: it names the file and the likely cause."""
+    if not path.exists():
+        return FileNotFoundError(f"Dataset file not found: '{path}'.")
+    return DatasetError(
+        f"Cannot read '{path}' ({path.stat().st_size} bytes) as {kind}: the file is truncated, corrupt or not {kind} "
+        f"({type(exc).__name__}: {exc})."
+    )

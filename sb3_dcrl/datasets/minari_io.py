@@ -16,12 +16,16 @@ import json
 import os
 import shutil
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 
-from sb3_dcrl.datasets.offline import DatasetError, OfflineDataset
+from sb3_dcrl.datasets.atomic import removed_on_sigterm
+from sb3_dcrl.datasets.offline import DatasetError, OfflineDataset, _jsonable
 
 #: Prefix of the ``metadata`` key under which :func:`save_minari` stores the dataset's own metadata.
 METADATA_KEY = "sb3_dcrl_metadata"
@@ -177,14 +181,8 @@ def save_minari(
                 infos={},
             )
         )
-    from gymnasium import spaces
-
-    from sb3_dcrl.datasets.loaders import _jsonable
-
     obs_space: spaces.Space = spaces.Box(-np.inf, np.inf, shape=(dataset.obs_dim,), dtype=np.float32)
     act_space: spaces.Space = spaces.Box(-np.inf, np.inf, shape=(dataset.action_dim,), dtype=np.float32)
-    import gymnasium as gym
-
     env: Any = None
     # An env id gymnasium does not know (e.g. from another machine) is kept in the metadata only.
     if env_id is not None and env_id in gym.registry:
@@ -196,12 +194,11 @@ def save_minari(
     if refs[0] is None or refs[1] is None or env is None:
         refs = (None, None)
     root = minari_dataset_path("")
-    with tempfile.TemporaryDirectory(dir=root, prefix=".tmp-sb3_dcrl-") as tmp:
+    root.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=root, prefix=".tmp-sb3_dcrl-") as tmp, removed_on_sigterm(Path(tmp)):
         old = os.environ.get("MINARI_DATASETS_PATH")
         os.environ["MINARI_DATASETS_PATH"] = tmp
         try:
-            import warnings
-
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)  # code_permalink / author_email not set
                 created = minari.create_dataset_from_buffers(

@@ -1,4 +1,4 @@
-"""The :class:`OfflineDataset` container: a fixed set of transitions plus metadata (DESIGN.md §5)."""
+"""The :class:`OfflineDataset` container: a fixed set of transitions plus metadata (see ``docs/datasets.md``)."""
 
 from __future__ import annotations
 
@@ -195,3 +195,19 @@ def _as_array(name: str, value: Any, dtype: type, ndim: int) -> np.ndarray:
         bad = int(np.sum(~np.isfinite(array)))
         raise DatasetError(f"Field '{name}' contains NaN or inf ({bad} values).")
     return array
+
+
+def _jsonable(value: Any) -> Any:
+    """``value`` with numpy arrays and scalars turned into lists and Python numbers, other objects into strings:
+    what ``json.dumps`` accepts, for the metadata the dataset writers store."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return str(value)

@@ -28,10 +28,13 @@ from typing import Any
 import gymnasium as gym
 import mujoco
 import numpy as np
-from tqdm.auto import tqdm
 
+from sb3_dcrl.datasets.collect import collect_dataset
+from sb3_dcrl.datasets.loaders import save_file, with_dataset_suffix
 from sb3_dcrl.datasets.offline import OfflineDataset
+from sb3_dcrl.datasets.registry import data_dir, register_dataset, register_dataset_maker
 from sb3_dcrl.envs.go1.controller import TrotController
+from sb3_dcrl.envs.go1.metrics import GO1_ENV_IDS
 
 #: Controller settings of each kind; ``None`` means uniform random actions.
 BEHAVIOR_KINDS: dict[str, dict[str, float] | None] = {
@@ -76,10 +79,11 @@ def generate_go1_dataset(
         ]
         joined = dict(parts[0].metadata, kind=kind, behavior_policy="medium + expert scripted trot")
         joined["parts"] = [p.metadata["kind"] for p in parts]
-        for key in ("return_mean", "return_std", "fall_rate", "n_episodes", "last_episode_complete"):
+        for key in ("return_mean", "return_std", "fall_rate", "n_episodes"):
             joined.pop(key, None)
+        joined["last_episode_cut"] = parts[-1].metadata["last_episode_cut"]
         data = OfflineDataset.concatenate(parts, metadata=joined)
-        episodes = [_complete_episodes(p, p.metadata["last_episode_complete"]) for p in parts]
+        episodes = [_complete_episodes(p) for p in parts]
         _record_statistics(data, np.concatenate([r for r, _ in episodes]), np.concatenate([f for _, f in episodes]))
         return data
 
@@ -87,33 +91,12 @@ def generate_go1_dataset(
     env = gym.make(env_id)
     controller = None if settings is None else TrotController(seed=seed, **settings)
     rng = np.random.default_rng(seed)
-    obs_dim = int(np.prod(env.observation_space.shape))  # type: ignore[arg-type]
-    observations = np.zeros((n_transitions, obs_dim), dtype=np.float32)
-    next_observations = np.zeros_like(observations)
-    actions = np.zeros((n_transitions, 12), dtype=np.float32)
-    rewards = np.zeros(n_transitions, dtype=np.float32)
-    terminals = np.zeros(n_transitions, dtype=bool)
-    timeouts = np.zeros(n_transitions, dtype=bool)
 
-    episode = 0
-    obs, _ = env.reset(seed=seed)
-    with tqdm(total=n_transitions, desc=f"{env_id} {kind}", disable=not progress_bar) as bar:
-        for i in range(n_transitions):
-            if controller is None:
-                action = rng.uniform(-1.0, 1.0, 12).astype(np.float32)
-            else:
-                action, _ = controller.predict(obs, deterministic=False)
-            next_obs, reward, terminated, truncated, _ = env.step(action)
-            observations[i], actions[i], rewards[i], next_observations[i] = obs, action, reward, next_obs
-            terminals[i], timeouts[i] = terminated, truncated and not terminated
-            obs = next_obs
-            if terminated or truncated:
-                episode += 1
-                obs, _ = env.reset(seed=seed + episode)
-            bar.update()
-    env.close()
-    last_complete = bool(terminals[-1] or timeouts[-1])
-    timeouts[-1] |= not last_complete  # the dataset end cuts the last episode
+    def act(obs: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+        if controller is None:
+            return rng.uniform(-1.0, 1.0, (1, 12)).astype(np.float32)
+        action, _ = controller.predict(obs[0], deterministic=False)
+        return np.asarray(action)[None]
 
     metadata: dict[str, Any] = {
         "env_id": env_id,
@@ -123,17 +106,25 @@ def generate_go1_dataset(
         "seed": seed,
         "versions": _versions(),
     }
-    metadata["last_episode_complete"] = last_complete
-    data = OfflineDataset(observations, actions, rewards, next_observations, terminals, timeouts, metadata=metadata)
-    _record_statistics(data, *_complete_episodes(data, last_complete))
+    # Episode i is reset with seed + i; the dataset end cuts the last episode (a time-out).
+    data = collect_dataset(
+        env,
+        act,
+        n_transitions,
+        reset_seed=lambda slot, episode: seed + episode,
+        metadata=metadata,
+        progress_bar=progress_bar,
+        desc=f"{env_id} {kind}",
+    )
+    _record_statistics(data, *_complete_episodes(data))
     return data
 
 
-def _complete_episodes(data: OfflineDataset, last_complete: bool) -> tuple[np.ndarray, np.ndarray]:
+def _complete_episodes(data: OfflineDataset) -> tuple[np.ndarray, np.ndarray]:
     """Returns and fall flags of the episodes; one cut by the dataset end counts only when it is the only one."""
     returns = data.episode_returns()
     falls = data.terminals[data.episode_ends]
-    if len(returns) > 1 and not last_complete:
+    if len(returns) > 1 and data.metadata["last_episode_cut"]:
         returns, falls = returns[:-1], falls[:-1]
     return returns, falls
 
@@ -164,9 +155,8 @@ def registered_name(kind: str, env_id: str = "Go1-v0") -> str:
 
 
 def register_go1_datasets() -> None:
-    """Register ``go1-<kind>-v0`` for every kind, as files in the dataset folder with their make command."""
-    from sb3_dcrl.datasets.registry import register_dataset
-
+    """Register ``go1-<kind>-v0`` for every kind, as files in the dataset folder with their make command,
+    and the scripted trot as the maker of ``python -m sb3_dcrl.datasets make --env Go1...``."""
     for kind in DATASET_KINDS:
         name = registered_name(kind)
         register_dataset(
@@ -175,14 +165,18 @@ def register_go1_datasets() -> None:
             make_command=f"python -m sb3_dcrl.envs.go1 --name {name}",
             description=f"Go1-v0, {kind} data of the scripted trot, {DEFAULT_TRANSITIONS} transitions",
         )
+    for env_id in GO1_ENV_IDS:
+        register_dataset_maker(
+            env_id,
+            generate_go1_dataset,
+            DATASET_KINDS,
+            description="the scripted trot controller",
+            command="python -m sb3_dcrl.envs.go1",
+        )
 
 
 def main(argv: list[str] | None = None) -> None:
     """Command line: write a Go1 dataset to an HDF5 (or ``.npz``) file."""
-    import sb3_dcrl  # noqa: F401  (registers the envs)
-    from sb3_dcrl.datasets.loaders import save_hdf5, save_npz
-    from sb3_dcrl.datasets.registry import data_dir
-
     parser = argparse.ArgumentParser(
         prog="python -m sb3_dcrl.envs.go1", description="Collect a Go1 dataset with the scripted trot controller."
     )
@@ -191,7 +185,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--kind", choices=DATASET_KINDS)
     parser.add_argument("--transitions", type=int, default=DEFAULT_TRANSITIONS)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", help="output path, .hdf5 / .h5 (D4RL layout) or .npz")
+    parser.add_argument("--out", help="output path, .hdf5 / .h5 (D4RL layout) or .npz; a bare name gets .hdf5")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     args = parser.parse_args(argv)
     if args.name is not None:
@@ -202,9 +196,16 @@ def main(argv: list[str] | None = None) -> None:
         args.out = args.out or str(data_dir() / f"{args.name}.hdf5")
     if args.kind is None or args.out is None:
         parser.error("give --name, or both --kind and --out.")
+    try:
+        out, note = with_dataset_suffix(args.out, "npz" if args.out.endswith(".npz") else "hdf5")
+    except ValueError as exc:
+        parser.error(str(exc))
+    if note is not None:
+        print(note)
+    if out.exists() and not args.overwrite:
+        parser.error(f"'{out}' already exists; pass --overwrite to replace it.")
     data = generate_go1_dataset(args.env, args.kind, args.transitions, args.seed)
-    save = save_npz if args.out.endswith(".npz") else save_hdf5
-    path = save(data, args.out, overwrite=args.overwrite)
+    path = save_file(data, out, overwrite=args.overwrite)
     meta = data.metadata
     print(
         f"Wrote {path}: {len(data)} transitions, {meta['n_episodes']} episodes, "

@@ -1,6 +1,6 @@
 """Exact nearest-neighbour batch cost against dataset size, on prefixes of one dataset (docs/benchmarks.md).
 
-    python docs/scripts/nn_scaling.py /work/data/hopper-medium-2m.hdf5 --env Hopper-v5 --sizes 100000 1000000 2000000
+    python scripts/nn_scaling.py /work/data/hopper-medium-2m.hdf5 --env Hopper-v5 --sizes 100000 1000000 2000000
 
 The same measurement as ``python -m sb3_dcrl.benchmark throughput --nn-sizes``
 (:func:`sb3_dcrl.benchmark.throughput.nn_scaling`), without the training part; one thread.
@@ -29,7 +29,9 @@ def main() -> None:
     th.set_num_threads(1)
     set_kdtree_threads(1)
     data = load_dataset(args.dataset)
-    rows = nn_scaling(data, gym.make(args.env).action_space, args.sizes)
+    action_space = gym.make(args.env).action_space
+    assert isinstance(action_space, gym.spaces.Box)
+    rows = nn_scaling(data, action_space, args.sizes)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=2)

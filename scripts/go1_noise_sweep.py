@@ -2,7 +2,7 @@
 
 8 episodes per level on Go1-v0 (seeds 0-7, random commands).
 
-Run: python docs/scripts/go1_noise_sweep.py
+Run: python scripts/go1_noise_sweep.py
 """
 
 import sb3_dcrl  # noqa: F401

@@ -1,8 +1,8 @@
 """Exact search on Go1's 59-dimensional keys: KD-tree against the certified full scan (docs/constraint.md).
 
-    python docs/scripts/go1_search_speed.py --transitions 20000 --lists 32   # query table, 19 669 pairs
-    python docs/scripts/go1_search_speed.py --transitions 200000             # query table, 200 000 pairs
-    python docs/scripts/go1_search_speed.py --transitions 20000 --train      # DCRL_DFG steps/s with each search
+    python scripts/go1_search_speed.py --transitions 20000 --lists 32   # query table, 19 669 pairs
+    python scripts/go1_search_speed.py --transitions 200000             # query table, 200 000 pairs
+    python scripts/go1_search_speed.py --transitions 20000 --train      # DCRL_DFG steps/s with each search
 
 Needs the registered ``go1-medium-expert-v0`` file (``python -m sb3_dcrl.envs.go1 --name go1-medium-expert-v0``).
 Queries are 256 pairs at dataset states, as in a training step; both searches must give the same distances.
@@ -21,7 +21,7 @@ from stable_baselines3.common.logger import configure
 
 from sb3_dcrl import DCRL_DFG
 from sb3_dcrl.benchmark.go1 import GO1_HYPERPARAMS, episode_subset
-from sb3_dcrl.common.constraint import DatasetConstraint, set_kdtree_threads
+from sb3_dcrl.common.constraint import DatasetConstraint, SearchKind, set_kdtree_threads
 from sb3_dcrl.datasets import load_dataset
 
 
@@ -30,7 +30,8 @@ def query_table(data, lists: int) -> None:
     idx = rng.integers(0, len(data), 256)
     base = data.actions[idx]
     constraints = {}
-    for search, k in (("kdtree", 0), ("brute", lists)):
+    searches: tuple[tuple[SearchKind, int], ...] = (("kdtree", 0), ("brute", lists))
+    for search, k in searches:
         start = time.perf_counter()
         constraints[search] = DatasetConstraint(data, beta=0.5, search=search, candidate_neighbours=k)
         print(f"{search}: setup {time.perf_counter() - start:.1f} s (lists of {k}: {constraints[search].setup_seconds:.1f} s)")
@@ -58,7 +59,7 @@ def train_speed(data, steps: int) -> None:
     results = {}
     for name, kwargs in (("kdtree, no lists", {"search": "kdtree", "candidate_neighbours": 0}), ("auto", {})):
         start = time.perf_counter()
-        model = DCRL_DFG("MlpPolicy", env, dataset=data, seed=0, **GO1_HYPERPARAMS, **kwargs)
+        model = DCRL_DFG("MlpPolicy", env, dataset=data, seed=0, **{**GO1_HYPERPARAMS, **kwargs})  # type: ignore[arg-type]
         setup = time.perf_counter() - start
         model.set_logger(configure(None, []))
         model.learn(50)

@@ -1,6 +1,6 @@
 """Certified fraction and bounded-search time against the candidate list length K (docs/benchmarks.md).
 
-    python docs/scripts/candidate_list_length.py DATASET.hdf5 MODEL.zip --env Hopper-v5 --lists 32 64
+    python scripts/candidate_list_length.py DATASET.hdf5 MODEL.zip --env Hopper-v5 --lists 32 64
 
 Queries as in a training step at the saved model's actions: 20 batches of 256 policy queries
 (s_i, pi(s_i)) and 256 next-state queries (s_i+1, pi_target(s_i+1)), merged per batch; one thread.
@@ -45,8 +45,8 @@ def main() -> None:
         setup = time.perf_counter() - start
         set_kdtree_threads(1)
         seconds, certified, total = 0.0, 0, 0
-        for idx, policy_actions, next_idx, next_actions in batches:
-            first = constraint.candidate_bounds(idx, policy_actions)
+        for batch_idx, policy_actions, next_idx, next_actions in batches:
+            first = constraint.candidate_bounds(batch_idx, policy_actions)
             second = constraint.candidate_bounds(next_idx, next_actions)
             merged = CandidateQuery(*(np.concatenate([a, b]) for a, b in zip(first, second)))
             start = time.perf_counter()

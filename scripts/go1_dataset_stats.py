@@ -1,6 +1,6 @@
 """Statistics of Go1 dataset files (the table of docs/go1.md).
 
-Run: python docs/scripts/go1_dataset_stats.py FILE [FILE ...]
+Run: python scripts/go1_dataset_stats.py FILE [FILE ...]
 """
 
 import sys

@@ -1,6 +1,6 @@
 """Env steps per second of the Go1 envs while the noiseless trot walks (controller time excluded).
 
-Run: python docs/scripts/go1_speed.py
+Run: python scripts/go1_speed.py
 """
 
 import os
@@ -15,15 +15,15 @@ from sb3_dcrl.envs.go1 import GO1_ENV_IDS, TrotController
 controller = TrotController()
 for env_id in GO1_ENV_IDS:
     env = gym.make(env_id)
-    obs, _ = env.reset(seed=0)
+    obs, _info = env.reset(seed=0)
     step_time = 0.0
-    for _ in range(2000):
-        action, _ = controller.predict(obs, deterministic=True)
+    for _step in range(2000):
+        action, _state = controller.predict(obs, deterministic=True)
         start = time.perf_counter()
-        obs, _, terminated, truncated, _ = env.step(action)
+        obs, _reward, terminated, truncated, _info = env.step(action)
         step_time += time.perf_counter() - start
         if terminated or truncated:
-            obs, _ = env.reset()
+            obs, _info = env.reset()
     print(f"{env_id}: {2000 / step_time:.0f} env steps/s")
 
 obs, _ = gym.make("Go1-v0").reset(seed=0)
