@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import gymnasium as gym
@@ -572,3 +573,136 @@ def test_registered_file_error_uses_the_current_data_dir(tmp_path, monkeypatch) 
     message = str(info.value)
     expected = tmp_path / "elsewhere" / "walker2d-expert-v5.hdf5"
     assert f"--out {expected}" in message and "--env Walker2d-v5 --kind expert" in message
+
+
+# ---------------------------------------------------------------------------------------------- bad files, outputs, signals
+def _small_dataset(n: int = 40) -> OfflineDataset:
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(n, 3))
+    return OfflineDataset(obs, rng.uniform(-1, 1, (n, 1)), rng.normal(size=n), obs + 0.1, np.zeros(n), np.zeros(n))
+
+
+@pytest.mark.parametrize("suffix", [".hdf5", ".npz"])
+def test_truncated_or_garbage_file_gives_a_dataset_error_naming_it(tmp_path, suffix, capsys):
+    from sb3_dcrl.datasets import save_file
+    from sb3_dcrl.datasets.__main__ import main as cli
+
+    path = save_file(_small_dataset(2000), tmp_path / f"data{suffix}")
+    content = path.read_bytes()
+    path.write_bytes(content[: len(content) // 2])
+    with pytest.raises(DatasetError, match=rf"data{suffix}.*truncated, corrupt"):
+        load_dataset(path)
+    garbage = tmp_path / f"garbage{suffix}"
+    garbage.write_bytes(b"not a dataset at all" * 10)
+    with pytest.raises(DatasetError, match=rf"garbage{suffix}"):
+        load_dataset(garbage)
+    assert cli(["info", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and f"data{suffix}" in err[0]
+
+
+def test_make_out_without_suffix_gets_hdf5_and_unknown_suffix_is_refused(tmp_path, capsys):
+    from sb3_dcrl.datasets.__main__ import main as cli
+
+    base = ["make", "--env", "Pendulum-v1", "--kind", "random", "--transitions", "60", "--n-envs", "1", "--no-progress"]
+    assert cli([*base, "--out", str(tmp_path / "pendulum")]) == 0
+    assert "writing" in capsys.readouterr().out
+    assert not (tmp_path / "pendulum").exists()
+    assert len(load_dataset(tmp_path / "pendulum.hdf5")) == 60
+    assert cli([*base, "--out", str(tmp_path / "pendulum.txt")]) == 2
+    assert "a dataset file ends in" in capsys.readouterr().err
+    assert not (tmp_path / "pendulum.txt").exists()
+
+
+SIGTERM_DURING_WRITE = """
+import os, signal, sys
+import h5py
+import numpy as np
+from sb3_dcrl.datasets import OfflineDataset, save_hdf5
+
+original = h5py.Group.create_dataset
+
+def create_then_terminate(self, name, *args, **kwargs):
+    out = original(self, name, *args, **kwargs)
+    if name == "rewards":  # half-way through the write
+        os.kill(os.getpid(), signal.SIGTERM)
+    return out
+
+h5py.Group.create_dataset = create_then_terminate
+n = 1000
+obs = np.zeros((n, 3))
+save_hdf5(OfflineDataset(obs, np.zeros((n, 1)), np.zeros(n), obs, np.zeros(n), np.zeros(n)), sys.argv[1])
+print("not reached")
+"""
+
+
+def test_sigterm_during_a_write_leaves_no_temporary_file(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    target = tmp_path / "big.hdf5"
+    result = subprocess.run([sys.executable, "-c", SIGTERM_DURING_WRITE, str(target)], capture_output=True, text=True)
+    assert result.returncode == -signal.SIGTERM, result.stderr
+    assert "not reached" not in result.stdout
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_stale_temporary_of_an_ended_process_is_removed_by_the_next_write(tmp_path):
+    import subprocess
+    import sys
+
+    from sb3_dcrl.datasets import save_hdf5
+
+    ended = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / f".data.hdf5.tmp-{int(ended.stdout)}"
+    stale.write_bytes(b"partial")
+    alive = tmp_path / f".data.hdf5.tmp-{os.getppid()}"  # a live process's write in progress is kept
+    alive.write_bytes(b"partial")
+    save_hdf5(_small_dataset(), tmp_path / "data.hdf5")
+    assert not stale.exists() and alive.exists()
+    assert len(load_dataset(tmp_path / "data.hdf5")) == 40
+
+
+# ---------------------------------------------------------------------------------------------- on-policy zips
+@pytest.fixture(scope="module")
+def on_policy_zips(tmp_path_factory):
+    from sb3_contrib import TRPO
+    from stable_baselines3 import A2C, PPO
+
+    folder = tmp_path_factory.mktemp("zips")
+    paths = {}
+    for cls, kwargs in (
+        (A2C, {"n_steps": 5}),
+        (PPO, {"n_steps": 32, "batch_size": 16}),
+        (TRPO, {"n_steps": 32, "batch_size": 16}),
+    ):
+        model = cls("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", **kwargs)
+        model.learn(32)
+        paths[cls.__name__] = folder / f"{cls.__name__.lower()}_pendulum.zip"
+        model.save(paths[cls.__name__])
+    return paths
+
+
+def test_detect_algorithm_tells_the_on_policy_algorithms_apart(on_policy_zips):
+    from sb3_dcrl.datasets.generate import detect_algorithm
+
+    assert {name: detect_algorithm(path) for name, path in on_policy_zips.items()} == {
+        "A2C": "A2C",
+        "PPO": "PPO",
+        "TRPO": "TRPO",
+    }
+
+
+def test_datasets_make_with_an_a2c_policy(on_policy_zips, tmp_path, capsys):
+    from sb3_dcrl.datasets.__main__ import main as cli
+
+    out = tmp_path / "a2c.hdf5"
+    args = ["make", "--env", "Pendulum-v1", "--kind", "medium", "--policy", str(on_policy_zips["A2C"]), "--policy-algo"]
+    rest = ["--transitions", "400", "--n-envs", "2", "--no-progress", "--out", str(out)]
+    assert cli([*args, "A2C", *rest]) == 0
+    data = load_dataset(out)
+    assert len(data) == 400 and data.metadata["behavior_policy"]["algo"] == "A2C"
+    with pytest.raises(SystemExit):
+        cli([*args, "NOPE", *rest, "--overwrite"])
+    assert "invalid choice" in capsys.readouterr().err

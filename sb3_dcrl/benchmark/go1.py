@@ -27,8 +27,8 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.logger import configure
 
-from sb3_dcrl.datasets.registry import load_dataset
 from sb3_dcrl.datasets.offline import OfflineDataset
+from sb3_dcrl.datasets.registry import load_dataset
 
 #: DCRL_DFG arguments of the ``Go1-v0`` entry of ``hyperparams/dcrl_dfg.yml`` (a test checks they agree).
 GO1_HYPERPARAMS: dict[str, Any] = {

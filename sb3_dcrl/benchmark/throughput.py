@@ -30,8 +30,8 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import configure
 
 from sb3_dcrl.benchmark.peers import rss_mib
-from sb3_dcrl.datasets.registry import load_dataset
 from sb3_dcrl.datasets.offline import OfflineDataset
+from sb3_dcrl.datasets.registry import load_dataset
 
 
 def fill_replay_buffer(buffer: ReplayBuffer, data: OfflineDataset) -> None:

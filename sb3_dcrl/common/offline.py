@@ -28,8 +28,8 @@ from stable_baselines3.td3.policies import Actor
 from sb3_dcrl.common.buffers import DatasetConstraintReplayBuffer
 from sb3_dcrl.common.constraint import DatasetConstraint
 from sb3_dcrl.common.policies import DCRLCritic, DCRLPolicy
-from sb3_dcrl.datasets.registry import load_dataset
 from sb3_dcrl.datasets.offline import OfflineDataset
+from sb3_dcrl.datasets.registry import load_dataset
 
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
 
