@@ -12,6 +12,7 @@ import pytest
 
 from sb3_dcrl.benchmark import peers
 from sb3_dcrl.benchmark import scores as bs
+from sb3_dcrl.benchmark.scores import grid
 from sb3_dcrl.datasets.loaders import save_npz
 from sb3_dcrl.envs import toy_car
 
@@ -77,7 +78,8 @@ def test_grid_runs_resumes_and_reports_from_stored_results(toycar_file, tmp_path
         assert r["final_score"] == pytest.approx(np.mean(r["score_curve"]))
     report = bs.write_report(config, results, tmp_path)
     text = report.read_text()
-    assert "| toycar-tiny |" in text and text.count("(n = 2)") == 4 and "PRDC ablation" in text
+    # Two tables (score and best evaluation) of four in-package cells each.
+    assert "| toycar-tiny |" in text and text.count("(n = 2)") == 8 and "PRDC ablation" in text
     assert (tmp_path / "curves.png").stat().st_size > 1000
     rows = (tmp_path / "scores.csv").read_text().splitlines()
     assert len(rows) == 5 and rows[0].startswith("dataset,algo,label,score_mean")
@@ -86,7 +88,7 @@ def test_grid_runs_resumes_and_reports_from_stored_results(toycar_file, tmp_path
     def no_training(*args, **kwargs):
         raise AssertionError("a finished run was trained again")
 
-    monkeypatch.setattr(bs, "train_in_package", no_training)
+    monkeypatch.setattr(grid, "train_in_package", no_training)
     again = bs.run_scores(config, tmp_path, progress=False)
     assert "0 runs to do, 8 already finished" in capsys.readouterr().out
     assert [r["final_score"] for r in again] == [r["final_score"] for r in results]
@@ -103,7 +105,7 @@ def test_grid_runs_resumes_and_reports_from_stored_results(toycar_file, tmp_path
     # An unfinished run (no result.json) is redone.
     (folder / peers.RESULT_FILE).unlink()
     calls = []
-    monkeypatch.setattr(bs, "train_in_package", lambda *a, **k: calls.append(a[2:4]) or {})
+    monkeypatch.setattr(grid, "train_in_package", lambda *a, **k: calls.append(a[2:4]) or {})
     bs.run_scores(config, tmp_path, progress=False)
     assert calls == [("bc", 0)]
 
@@ -231,7 +233,7 @@ def test_the_command_line_exits_non_zero_when_a_run_fails(toycar_file, tmp_path,
             raise RuntimeError("out of memory (simulated)")
         return original(config, info, algo, *args, **kwargs)
 
-    monkeypatch.setattr(bs, "train_in_package", dfg_breaks)
+    monkeypatch.setattr(grid, "train_in_package", dfg_breaks)
     out = tmp_path / "out"
     with pytest.raises(SystemExit, match="1 run\\(s\\) failed"):
         bs.cli(["--config", str(config_file), "--out", str(out), "--no-progress"])
@@ -239,7 +241,7 @@ def test_the_command_line_exits_non_zero_when_a_run_fails(toycar_file, tmp_path,
     assert "FAILED toycar-tiny dcrl_dfg seed 0: out of memory (simulated)" in printed
     assert (out / "report.md").is_file() and len(bs.collect_results(out, tiny_config(toycar_file))) == 1
     # Run again without the failure: only the failed run is trained, and the command succeeds.
-    monkeypatch.setattr(bs, "train_in_package", original)
+    monkeypatch.setattr(grid, "train_in_package", original)
     bs.cli(["--config", str(config_file), "--out", str(out), "--no-progress"])
     assert "1 runs to do, 1 already finished" in capsys.readouterr().out
 

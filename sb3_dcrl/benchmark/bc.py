@@ -72,6 +72,24 @@ class BehaviorCloning:
             self.num_timesteps += 1
         return self
 
+    def save_checkpoint(self, path: str) -> None:
+        """Write the network, the optimiser, the sampler's generator and the step count to ``path``."""
+        state = {
+            "net": self.net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "num_timesteps": self.num_timesteps,
+        }
+        th.save(state, path)
+
+    def load_checkpoint(self, path: str) -> None:
+        """Continue from :meth:`save_checkpoint`'s file exactly (same batches, same updates)."""
+        state = th.load(path, weights_only=True, map_location=self.device)
+        self.net.load_state_dict(state["net"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.num_timesteps = int(state["num_timesteps"])
+
     def predict(self, observation: np.ndarray, state=None, episode_start=None, deterministic: bool = True):
         """Actions in the environment's units, SB3-style ``(actions, state)``."""
         obs = th.as_tensor(np.asarray(observation, dtype=np.float32), device=self.device)

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import random
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -168,10 +170,7 @@ def read_evaluations(run_dir: str | Path) -> list[dict[str, Any]]:
 
 def write_result(run_dir: str | Path, result: dict[str, Any]) -> None:
     """Mark a run finished: ``result.json`` holds its settings and summary (written last, atomically)."""
-    path = Path(run_dir) / RESULT_FILE
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(path)
+    _write_atomically(Path(run_dir) / RESULT_FILE, json.dumps(result, indent=2))
 
 
 def read_result(run_dir: str | Path) -> dict[str, Any] | None:
@@ -180,10 +179,108 @@ def read_result(run_dir: str | Path) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+def write_evaluations(run_dir: str | Path, records: Sequence[dict[str, Any]]) -> None:
+    """Replace the run log by ``records`` (atomically): a resumed run starts from its checkpoint's evaluations."""
+    path = Path(run_dir) / EVALUATIONS_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _write_atomically(path, "".join(json.dumps(r) + "\n" for r in records))
+
+
 def reset_run(run_dir: str | Path) -> None:
-    """Remove the log of an unfinished run, so that a restart does not mix two partial runs."""
-    for name in (EVALUATIONS_FILE, RESULT_FILE):
+    """Remove the log and checkpoints of an unfinished run, so that a restart does not mix two partial runs."""
+    for name in (EVALUATIONS_FILE, RESULT_FILE, CHECKPOINT_FILE):
         (Path(run_dir) / name).unlink(missing_ok=True)
+    folder = Path(run_dir) / CHECKPOINT_DIR
+    if folder.is_dir():
+        for path in folder.iterdir():
+            path.unlink()
+        folder.rmdir()
+
+
+# ---------------------------------------------------------------------------------------------- checkpoints
+#: Pointer to a run's last complete checkpoint: its step, files, training seconds and evaluations so far.
+CHECKPOINT_FILE = "checkpoint.json"
+#: Folder of the checkpoint files; each checkpoint's files share the prefix ``step<k>``.
+CHECKPOINT_DIR = "checkpoints"
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename: a reader sees the old or the new file whole."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with tmp.open("w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_checkpoint(
+    run_dir: str | Path, step: int, save: Callable[[Path], None], evaluations: Sequence[dict[str, Any]], seconds: float
+) -> Path:
+    """Write a checkpoint at gradient ``step``; a run stopped at any moment keeps a complete one.
+
+    ``save(prefix)`` writes the checkpoint's files, each named ``prefix`` plus a suffix. Only then is
+    :data:`CHECKPOINT_FILE` replaced (atomically) to point at them, and the previous checkpoint's files
+    are removed: a kill during ``save`` leaves the previous checkpoint in force.
+
+    :param run_dir: the run folder
+    :param step: gradient steps done
+    :param save: writes the files of the checkpoint
+    :param evaluations: the run's evaluations so far (restored with the checkpoint)
+    :param seconds: training wall seconds so far
+    :return: the prefix of the new checkpoint's files
+    """
+    folder = Path(run_dir) / CHECKPOINT_DIR
+    folder.mkdir(parents=True, exist_ok=True)
+    prefix = folder / f"step{step:09d}"
+    save(prefix)
+    files = sorted(p.name for p in folder.glob(prefix.name + ".*"))
+    record = {"step": int(step), "files": files, "seconds": float(seconds), "evaluations": list(evaluations)}
+    _write_atomically(Path(run_dir) / CHECKPOINT_FILE, json.dumps(record))
+    for path in folder.iterdir():
+        if path.name not in files:
+            path.unlink()
+    return prefix
+
+
+def read_checkpoint(run_dir: str | Path) -> dict[str, Any] | None:
+    """The run's last complete checkpoint (``step``, ``files``, ``seconds``, ``evaluations``, ``prefix``), or None."""
+    pointer = Path(run_dir) / CHECKPOINT_FILE
+    if not pointer.exists():
+        return None
+    record = dict(json.loads(pointer.read_text()))
+    folder = Path(run_dir) / CHECKPOINT_DIR
+    if not all((folder / name).is_file() for name in record["files"]):
+        raise FileNotFoundError(f"checkpoint {pointer} names files that are missing from {folder}")
+    record["prefix"] = folder / f"step{record['step']:09d}"
+    return record
+
+
+def save_rng_states(path: str | Path) -> None:
+    """Save the global generators of numpy, torch (if imported) and Python's ``random`` to an ``.npz`` file."""
+    _kind, keys, pos, has_gauss, cached = np.random.get_state()  # type: ignore[misc]
+    arrays: dict[str, Any] = {
+        "numpy_keys": keys,
+        "numpy_rest": np.array([pos, has_gauss, cached], dtype=np.float64),
+        "python": np.array(json.dumps(random.getstate())),
+    }
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        arrays["torch"] = torch.get_rng_state().numpy()
+    with Path(path).open("wb") as f:
+        np.savez(f, **arrays)
+
+
+def load_rng_states(path: str | Path) -> None:
+    """Restore the generators saved by :func:`save_rng_states`."""
+    with np.load(path) as saved:
+        pos, has_gauss, cached = saved["numpy_rest"]
+        np.random.set_state(("MT19937", saved["numpy_keys"], int(pos), int(has_gauss), float(cached)))
+        version, state, gauss = json.loads(str(saved["python"]))
+        random.setstate((version, tuple(state), gauss))
+        torch = sys.modules.get("torch")
+        if torch is not None and "torch" in saved:
+            torch.set_rng_state(torch.from_numpy(saved["torch"].copy()))
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
@@ -273,44 +370,74 @@ def train_peer(
     eval_episodes: int,
     out: str | Path,
     device: str = "cpu:0",
+    checkpoint_every: int | None = None,
 ) -> dict[str, Any]:
     """Train one peer for ``steps`` gradient steps, evaluating every ``eval_every`` steps; write its run log.
 
-    One JSON line per evaluation goes to stdout as well, for the caller's progress display.
+    Every ``checkpoint_every`` steps (a multiple of ``eval_every``; default ``eval_every``) the run saves a
+    checkpoint through d3rlpy's own ``save_model`` (networks, optimisers and their learning-rate
+    schedules), with d3rlpy's gradient-step counter and the global random generators; a run that finds a
+    checkpoint in ``out`` resumes from it. One JSON line per evaluation goes to stdout as well, for the
+    caller's progress display.
     """
     import d3rlpy
     import torch
+    from d3rlpy.algos.utility import build_scalers_with_transition_picker
 
     torch.set_num_threads(1)
+    checkpoint_every = checkpoint_every or eval_every
+    if checkpoint_every % eval_every:
+        raise ValueError(f"checkpoint_every ({checkpoint_every}) must be a multiple of eval_every ({eval_every}).")
     d3rlpy.seed(seed)
     data = load_mdp_dataset(dataset)
     model = make_peer(algo, env_id, steps, device)
-    reset_run(out)
-    train_seconds, start = 0.0, time.perf_counter()
+    checkpoint = read_checkpoint(out)
+    done, train_seconds, evaluations = 0, 0.0, []
+    if checkpoint is not None:
+        build_scalers_with_transition_picker(model, data)
+        model.build_with_dataset(data)
+        model.load_model(str(checkpoint["prefix"]) + ".d3rlpy.pt")
+        model.set_grad_step(int(checkpoint["step"]))
+        load_rng_states(str(checkpoint["prefix"]) + ".rng.npz")
+        done, train_seconds, evaluations = checkpoint["step"], checkpoint["seconds"], checkpoint["evaluations"]
+        write_evaluations(out, evaluations)
+        print(f"resuming {algo} seed {seed} at step {done}", file=sys.stderr, flush=True)
+    else:
+        reset_run(out)
+    start = time.perf_counter()
 
     def predict(obs: np.ndarray) -> np.ndarray:
         return model.predict(obs[None])[0]
 
+    def save(prefix: Path) -> None:
+        model.save_model(str(prefix) + ".d3rlpy.pt")
+        save_rng_states(str(prefix) + ".rng.npz")
+
     def on_epoch(algo_: Any, epoch: int, total_step: int) -> None:
         nonlocal train_seconds, start
         train_seconds += time.perf_counter() - start
-        returns = evaluate_returns(predict, env_id, eval_episodes, evaluation_seed(seed, epoch - 1))
-        print(json.dumps(append_evaluation(out, total_step, returns, train_seconds)), flush=True)
+        step = done + total_step
+        returns = evaluate_returns(predict, env_id, eval_episodes, evaluation_seed(seed, step // eval_every - 1))
+        evaluations.append(append_evaluation(out, step, returns, train_seconds))
+        print(json.dumps(evaluations[-1]), flush=True)
+        if step % checkpoint_every == 0 or step == steps:
+            write_checkpoint(out, step, save, evaluations, train_seconds)
         start = time.perf_counter()
 
-    # fit() rather than fitter(): PRDC builds its nearest-neighbour index in fit() only.
-    model.fit(
-        data,
-        n_steps=steps,
-        n_steps_per_epoch=eval_every,
-        experiment_name=f"{algo}_seed{seed}",
-        with_timestamp=False,
-        logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
-        show_progress=False,
-        save_interval=10**9,
-        epoch_callback=on_epoch,
-    )
-    return {"algo": algo, "steps": steps, "train_seconds": train_seconds, "d3rlpy": d3rlpy.__version__}
+    if steps > done:
+        # fit() rather than fitter(): PRDC builds its nearest-neighbour index in fit() only.
+        model.fit(
+            data,
+            n_steps=steps - done,
+            n_steps_per_epoch=eval_every,
+            experiment_name=f"{algo}_seed{seed}",
+            with_timestamp=False,
+            logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
+            show_progress=False,
+            save_interval=10**9,
+            epoch_callback=on_epoch,
+        )
+    return {"algo": algo, "steps": steps, "train_seconds": train_seconds, "resumed_at": done, "d3rlpy": d3rlpy.__version__}
 
 
 def rss_mib(field: str = "VmRSS") -> float:
@@ -383,6 +510,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--eval-every", type=int, default=None)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--device", default="cpu:0")
+    parser.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints (default --eval-every)")
     parser.add_argument("--out", default=None, help="run folder (evaluations.jsonl; the summary goes to stdout)")
     args = parser.parse_args(argv)
     if args.throughput:
@@ -391,7 +519,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.eval_every is None or args.out is None:
         parser.error("training a run needs --eval-every and --out")
     result = train_peer(
-        args.algo, args.dataset, args.env, args.seed, args.steps, args.eval_every, args.eval_episodes, args.out, args.device
+        args.algo,
+        args.dataset,
+        args.env,
+        args.seed,
+        args.steps,
+        args.eval_every,
+        args.eval_episodes,
+        args.out,
+        args.device,
+        args.checkpoint_every,
     )
     print("RESULT " + json.dumps(result), flush=True)
 

@@ -1,4 +1,4 @@
-"""Replay buffers for offline training (DESIGN.md §2).
+"""Replay buffers for offline training (docs/design.md).
 
 - :class:`DatasetConstraintReplayBuffer`: the dataset itself, with its constraint;
 - :class:`ModelRolloutBuffer`: a bounded FIFO of model-rollout transitions for DCRL-DFI. Unlike
@@ -104,6 +104,14 @@ class DatasetConstraintReplayBuffer(ReplayBuffer):
             self._generator.seed()
         else:
             self._generator.manual_seed(int(seed))
+
+    def generator_state(self) -> th.Tensor:
+        """State of the sampling generator (for a checkpoint)."""
+        return self._generator.get_state()
+
+    def set_generator_state(self, state: th.Tensor) -> None:
+        """Restore the sampling generator's state from :meth:`generator_state`."""
+        self._generator.set_state(state)
 
     def add(self, *args: Any, **kwargs: Any) -> None:
         raise RuntimeError("DatasetConstraintReplayBuffer holds a fixed offline dataset: add() is not supported.")

@@ -281,6 +281,14 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     def _end_training(self) -> None:
         """Called when ``learn()``/``train()`` returns (e.g. to drop prefetched work)."""
 
+    def _checkpoint_state(self) -> dict[str, Any]:
+        """Training state that ``save()`` leaves out and a resumed run needs (tensors and numbers only);
+        see :mod:`sb3_dcrl.common.checkpoint`."""
+        return {}
+
+    def _load_checkpoint_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`_checkpoint_state` returned."""
+
     def _record(self, key: str, value: float) -> None:
         self._train_stats[key].append(float(value))
 

@@ -1,0 +1,72 @@
+"""Command line of the scores grid: ``python -m sb3_dcrl.benchmark scores ...`` (see :mod:`sb3_dcrl.benchmark.scores`)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from sb3_dcrl.benchmark import scores as package
+from sb3_dcrl.benchmark.scores.config import PEER_PYTHON_ENV, load_config
+from sb3_dcrl.benchmark.scores.grid import run_scores
+from sb3_dcrl.benchmark.scores.report import collect_results, write_report
+
+
+def cli(argv: Sequence[str] | None = None) -> None:
+    """Command line: ``python -m sb3_dcrl.benchmark scores [--quick] [--config NAME|FILE] [--out DIR] ...``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_dcrl.benchmark scores",
+        description=package.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--quick", action="store_true", help="the CI configuration (same as --config quick)")
+    parser.add_argument("--config", default="cpu", help="quick, screen, cpu-100k, cpu, gpu or a JSON file (default cpu)")
+    parser.add_argument("--out", type=Path, default=None, help="results folder (default runs/scores-<config>)")
+    parser.add_argument("--peer-python", default=None, help=f"Python with d3rlpy (default ${PEER_PYTHON_ENV})")
+    parser.add_argument("--datasets", nargs="+", default=None, help="override the configuration's datasets")
+    parser.add_argument("--algorithms", nargs="+", default=None, help="override its algorithms")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None, help="override its seeds")
+    parser.add_argument("--checkpoint-every", type=int, default=None, help="override its steps between checkpoints")
+    parser.add_argument("--report-only", action="store_true", help="build the report from stored runs, train nothing")
+    parser.add_argument("--no-report", action="store_true", help="train only (e.g. one cell of a distributed grid)")
+    parser.add_argument("--docs", type=Path, default=None, help="also write docs/_static/scores-<config>.{md,png}")
+    parser.add_argument("--launcher", choices=("local", "ray"), default="local", help="run the cells here or as Ray tasks")
+    parser.add_argument("--address", default=None, help="--launcher ray: the cluster's address (default: a local Ray)")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        config = load_config(
+            "quick" if args.quick else args.config,
+            datasets=args.datasets,
+            algorithms=args.algorithms,
+            seeds=args.seeds,
+            checkpoint_every=args.checkpoint_every,
+        )
+    except (ValueError, FileNotFoundError) as error:
+        parser.error(str(error))
+    out = args.out or Path("runs") / f"scores-{config.name}"
+    failures: list[str] = []
+    if args.report_only:
+        results = collect_results(out, config)
+    else:
+        results = run_scores(
+            config,
+            out,
+            args.peer_python,
+            progress=not args.no_progress,
+            failures=failures,
+            launcher=args.launcher,
+            address=args.address,
+        )
+    if not args.no_report:
+        report = write_report(config, results, out, args.docs)
+        print(report.read_text())
+        print(f"[scores] report: {report}; per-cell CSV: {out / 'scores.csv'}; curves: {out / 'curves.png'}")
+    if failures:
+        # The report shows what finished; the exit status tells a script that some runs did not.
+        raise SystemExit(f"[scores] {len(failures)} run(s) failed (listed above); run the command again to retry them.")
+
+
+if __name__ == "__main__":
+    cli(sys.argv[1:])

@@ -1,0 +1,139 @@
+"""The scores grid's configurations: which datasets, algorithms, seeds and budget (``configs/scores-*.json``)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sb3_dcrl.benchmark import peers
+
+#: Variable naming the Python that has d3rlpy (the peers' environment).
+PEER_PYTHON_ENV = "SB3_DCRL_PEER_PYTHON"
+#: Folder of the packaged configurations.
+CONFIG_DIR = Path(__file__).parent.parent / "configs"
+
+#: In-package algorithms: label, class and the keyword arguments that define the variant.
+IN_PACKAGE_ALGORITHMS: dict[str, dict[str, Any]] = {
+    "dcrl_dfg": {"label": "DCRL-DFG", "class": "DCRL_DFG", "kwargs": {}},
+    "dcrl_dfi": {"label": "DCRL-DFI", "class": "DCRL_DFI", "kwargs": {}},
+    # lambda = 0 and the nearest-neighbour action term on is PRDC inside DCRL_DFG (docs/design.md).
+    "prdc_ablation": {
+        "label": "PRDC ablation (DCRL-DFG, λ = 0, NN action)",
+        "class": "DCRL_DFG",
+        "kwargs": {"lambda_init": 0.0, "lambda_lr": 0.0, "nn_action_weight": 1.0},
+    },
+    "bc": {"label": "BC", "class": "BehaviorCloning", "kwargs": {}},
+}
+#: The classes an in-package algorithm or variant may name.
+IN_PACKAGE_CLASSES = ("DCRL_DFG", "DCRL_DFI", "BehaviorCloning")
+#: Every algorithm the benchmark knows, in the report's column order.
+ALGORITHMS: tuple[str, ...] = (*IN_PACKAGE_ALGORITHMS, *peers.PEER_ALGORITHMS)
+
+
+def algorithm_label(algo: str, config: ScoresConfig | None = None) -> str:
+    """The report's name of an algorithm (``config`` for the variants it defines)."""
+    return str(algorithm_spec(algo, config)["label"])
+
+
+def algorithm_spec(algo: str, config: ScoresConfig | None = None) -> dict[str, Any]:
+    """Label, class and keyword arguments of an in-package algorithm or variant, or a d3rlpy peer's entry."""
+    if config is not None and algo in config.variants:
+        return config.variants[algo]
+    return IN_PACKAGE_ALGORITHMS.get(algo) or peers.PEER_ALGORITHMS[algo]
+
+
+def is_in_package(algo: str, config: ScoresConfig | None = None) -> bool:
+    """Whether ``algo`` is trained in this process (an in-package algorithm or a variant), not by d3rlpy."""
+    return algo in IN_PACKAGE_ALGORITHMS or (config is not None and algo in config.variants)
+
+
+@dataclass
+class ScoresConfig:
+    """One benchmark grid and its budget.
+
+    :param name: short name, used in the report
+    :param datasets: dataset specs (registered names such as ``hopper-medium-v5`` or paths)
+    :param algorithms: keys of :data:`ALGORITHMS`
+    :param seeds: training seeds
+    :param steps: gradient steps per run
+    :param eval_every: gradient steps between evaluations
+    :param eval_episodes: episodes per evaluation
+    :param final_evaluations: the score of a run is the mean over its last this many evaluations
+    :param envs: Gymnasium id per dataset spec, where the dataset's name does not tell it
+    :param algorithm_kwargs: extra keyword arguments per algorithm (in-package algorithms only)
+    :param description: why this budget (printed in the report)
+    :param variants: in-package variants defined by the configuration, ``{key: {"label", "class", "kwargs"}}``
+        (``class`` one of ``DCRL_DFG``, ``DCRL_DFI``, ``BehaviorCloning``), to screen a method change
+        beside the defaults
+    :param checkpoint_every: gradient steps between checkpoints of a run (a multiple of ``eval_every``;
+        ``None``: at every evaluation); a stopped run resumes from its last checkpoint
+    :param notes: markdown lines printed under the tables (e.g. published figures to compare with)
+    """
+
+    name: str
+    datasets: list[str]
+    algorithms: list[str]
+    seeds: list[int]
+    steps: int
+    eval_every: int
+    eval_episodes: int
+    final_evaluations: int = 10
+    envs: dict[str, str] = field(default_factory=dict)
+    algorithm_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    description: str = ""
+    variants: dict[str, dict[str, Any]] = field(default_factory=dict)
+    checkpoint_every: int | None = None
+    notes: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        for key, variant in self.variants.items():
+            if key in ALGORITHMS or variant.get("class") not in IN_PACKAGE_CLASSES:
+                raise ValueError(
+                    f"Variant {key!r} must have a new name and a class among {list(IN_PACKAGE_CLASSES)}, got {variant}."
+                )
+            variant.setdefault("label", key)
+            variant.setdefault("kwargs", {})
+        unknown = [a for a in self.algorithms if a not in ALGORITHMS and a not in self.variants]
+        if unknown:
+            raise ValueError(f"Unknown algorithms {unknown}: choose from {[*ALGORITHMS, *self.variants]}.")
+        if self.checkpoint_every is not None and (self.checkpoint_every < 1 or self.checkpoint_every % self.eval_every):
+            raise ValueError(
+                f"checkpoint_every ({self.checkpoint_every}) must be a multiple of eval_every ({self.eval_every})."
+            )
+        if self.steps < 1 or self.eval_every < 1 or self.steps % self.eval_every:
+            raise ValueError(f"steps ({self.steps}) must be a positive multiple of eval_every ({self.eval_every}).")
+        if not 1 <= self.final_evaluations <= self.steps // self.eval_every:
+            raise ValueError(
+                f"final_evaluations ({self.final_evaluations}) must lie in [1, {self.steps // self.eval_every}] "
+                "(the number of evaluations of a run)."
+            )
+        if self.eval_episodes < 1 or not self.seeds or not self.datasets:
+            raise ValueError("A configuration needs eval_episodes >= 1, seeds and datasets.")
+
+    @property
+    def budget(self) -> str:
+        """Folder name of the budget, so that runs of different budgets never mix."""
+        return f"steps{self.steps}-every{self.eval_every}-ep{self.eval_episodes}"
+
+
+def dataset_label(spec: str) -> str:
+    """The report's name of a dataset spec: a file's stem, or the registered name itself."""
+    path = Path(spec)
+    return path.stem if path.suffix else spec
+
+
+def load_config(spec: str | Path, **overrides: Any) -> ScoresConfig:
+    """A packaged configuration by name (``quick``, ``cpu``, ``gpu``) or a JSON file; ``overrides`` replace fields."""
+    path = Path(spec)
+    if not path.is_file():
+        path = CONFIG_DIR / f"scores-{spec}.json"
+    if not path.is_file():
+        names = sorted(p.stem.removeprefix("scores-") for p in CONFIG_DIR.glob("scores-*.json"))
+        raise FileNotFoundError(f"No configuration {spec!r}: give a JSON file or one of {names}.")
+    values = json.loads(path.read_text())
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return ScoresConfig(**values)
+
+

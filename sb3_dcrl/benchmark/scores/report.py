@@ -1,0 +1,314 @@
+"""The grid's report, built from the stored run folders only: tables, learning curves, CSV and JSON."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_dcrl.benchmark import peers
+from sb3_dcrl.benchmark.scores.config import (
+    ALGORITHMS,
+    ScoresConfig,
+    algorithm_label,
+    algorithm_spec,
+    dataset_label,
+    is_in_package,
+)
+from sb3_dcrl.benchmark.scores.store import constructor_defaults
+
+
+def collect_results(out: str | Path, config: ScoresConfig) -> list[dict[str, Any]]:
+    """The finished runs of ``config``'s budget under ``out``: settings, evaluations and normalised scores."""
+    results = []
+    for path in sorted((Path(out) / "runs").glob(f"*/*/{config.budget}/seed*/{peers.RESULT_FILE}")):
+        result = json.loads(path.read_text())
+        settings = result["settings"]
+        if settings["dataset"] not in {dataset_label(s) for s in config.datasets}:
+            continue
+        if settings["algo"] not in config.algorithms or settings["seed"] not in config.seeds:
+            continue
+        low, high = result["reference_scores"]
+        evaluations = peers.read_evaluations(path.parent)
+        curve = [100.0 * (float(np.mean(e["returns"])) - low) / (high - low) for e in evaluations]
+        if len(curve) < config.final_evaluations:
+            continue
+        results.append(
+            {
+                **settings,
+                "steps_curve": [e["step"] for e in evaluations],
+                "score_curve": curve,
+                "final_score": float(np.mean(curve[-config.final_evaluations :])),
+                "best_score": float(np.max(curve)),
+                "final_return": float(np.mean([np.mean(e["returns"]) for e in evaluations[-config.final_evaluations :]])),
+                "train_seconds": float(evaluations[-1]["seconds"]),
+                "steps_per_second": float(settings["steps"] / max(evaluations[-1]["seconds"], 1e-9)),
+            }
+        )
+    return results
+
+
+def summarize(results: Sequence[dict[str, Any]], config: ScoresConfig | None = None) -> list[dict[str, Any]]:
+    """Mean ± std over seeds of the final and the best score, per (dataset, algorithm), in the report's order."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in results:
+        groups.setdefault((r["dataset"], r["algo"]), []).append(r)
+    rows = []
+    for (dataset, algo), group in groups.items():
+        scores = np.array([r["final_score"] for r in group])
+        best = np.array([r.get("best_score", np.nan) for r in group])
+        rows.append(
+            {
+                "dataset": dataset,
+                "algo": algo,
+                "label": algorithm_label(algo, config),
+                "score_mean": float(scores.mean()),
+                "score_std": float(scores.std()),
+                "best_mean": float(best.mean()),
+                "best_std": float(best.std()),
+                "seeds": len(group),
+                "steps": group[0]["steps"],
+                "train_seconds_mean": float(np.mean([r["train_seconds"] for r in group])),
+                "steps_per_second_mean": float(np.mean([r.get("steps_per_second", np.nan) for r in group])),
+            }
+        )
+    order = {a: i for i, a in enumerate(report_order(config))}
+    return sorted(rows, key=lambda r: (r["dataset"], order.get(r["algo"], len(order))))
+
+
+def report_order(config: ScoresConfig | None) -> list[str]:
+    """Columns of the report: the known algorithms, then the configuration's variants."""
+    return [*ALGORITHMS, *(config.variants if config is not None else {})]
+
+
+def markdown_table(config: ScoresConfig, rows: Sequence[dict[str, Any]], column: str = "score") -> str:
+    """Datasets × algorithms; each cell ``mean ± std (n = seeds)`` of the normalised score (``column="score"``,
+    the best in bold) or of the best evaluation (``"best"``), or the mean training time and gradient steps
+    per second of a run (``"time"``, evaluations excluded)."""
+    datasets = list(dict.fromkeys(r["dataset"] for r in rows))
+    algos = [a for a in config.algorithms if any(r["algo"] == a for r in rows)]
+    cell = {(r["dataset"], r["algo"]): r for r in rows}
+    lines = [
+        "| dataset | " + " | ".join(algorithm_label(a, config) for a in algos) + " |",
+        "|---|" + "---:|" * len(algos),
+    ]
+    key = "best_mean" if column == "best" else "score_mean"
+    for dataset in datasets:
+        best = max((cell[(dataset, a)][key] for a in algos if (dataset, a) in cell), default=np.nan)
+        cells = []
+        for algo in algos:
+            r = cell.get((dataset, algo))
+            if r is None:
+                cells.append("not run")
+                continue
+            if column == "time":
+                cells.append(f"{r['train_seconds_mean']:.0f} s ({r['steps_per_second_mean']:.0f} steps/s)")
+                continue
+            std = r["best_std"] if column == "best" else r["score_std"]
+            text = f"{r[key]:.1f} ± {std:.1f} (n = {r['seeds']})"
+            cells.append(f"**{text}**" if r[key] == best else text)
+        lines.append(f"| {dataset} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def where_dcrl_loses(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """One line per dataset where the better DCRL variant scores below another algorithm."""
+    lines = []
+    for dataset in dict.fromkeys(r["dataset"] for r in rows):
+        group = {r["algo"]: r for r in rows if r["dataset"] == dataset}
+        dcrl = [group[a] for a in ("dcrl_dfg", "dcrl_dfi") if a in group]
+        if not dcrl:
+            continue
+        best = max(dcrl, key=lambda r: r["score_mean"])
+        above = sorted(
+            (r for a, r in group.items() if a not in ("dcrl_dfg", "dcrl_dfi") and r["score_mean"] > best["score_mean"]),
+            key=lambda r: -r["score_mean"],
+        )
+        if above:
+            lines.append(
+                f"- **{dataset}**: the better DCRL variant ({best['label']}, {best['score_mean']:.1f}) is below "
+                + ", ".join(f"{r['label']} ({r['score_mean']:.1f})" for r in above)
+                + "."
+            )
+    return lines
+
+
+def hyperparameter_table(config: ScoresConfig) -> str:
+    """Markdown table of each algorithm's settings in ``config``: in-package variants (their keyword
+    arguments over the class defaults) and d3rlpy peers (the values of d3rlpy's reproduction scripts)."""
+    lines = ["| algorithm | settings | where the defaults come from |", "|---|---|---|"]
+    for algo in config.algorithms:
+        if is_in_package(algo, config):
+            spec = algorithm_spec(algo, config)
+            values = {**spec["kwargs"], **config.algorithm_kwargs.get(algo, {})}
+            source = f"`sb3_dcrl` defaults of `{spec['class']}`, with these keyword arguments"
+        else:
+            spec = peers.PEER_ALGORITHMS[algo]
+            values = {**spec["kwargs"], **spec.get("encoders", {}), **spec.get("scalers", {})}
+            if spec.get("cosine_actor_lr"):
+                values["actor_lr_schedule"] = "cosine over the run"
+            source = f"d3rlpy `{spec['source']}` (d3rlpy 2.x), `{spec['config']}`"
+        text = ", ".join(f"{k} = {v}" for k, v in values.items()) or "class defaults"
+        lines.append(f"| {algorithm_label(algo, config)} | {text} | {source} |")
+    return "\n".join(lines)
+
+
+def plot_curves(config: ScoresConfig, results: Sequence[dict[str, Any]], path: str | Path) -> None:
+    """Learning curves: normalised score against gradient steps, mean ± std over seeds, one panel per dataset."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    datasets = list(dict.fromkeys(r["dataset"] for r in results))
+    # At most three panels per row: a row of nine is unreadable.
+    n_cols = min(3, max(1, len(datasets)))
+    n_rows = max(1, -(-len(datasets) // n_cols))
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(5.5 * n_cols, 4.2 * n_rows + 1.0), squeeze=False)
+    for ax in axes.flat[len(datasets) :]:
+        ax.set_visible(False)
+    colors = plt.get_cmap("tab10")
+    for ax, dataset in zip(axes.flat, datasets, strict=False):
+        for i, algo in enumerate(report_order(config)):
+            runs = [r for r in results if r["dataset"] == dataset and r["algo"] == algo]
+            if not runs:
+                continue
+            curves = np.array([r["score_curve"] for r in runs])
+            mean, std = curves.mean(0), curves.std(0)
+            steps = np.array(runs[0]["steps_curve"])
+            ax.plot(steps, mean, color=colors(i % 10), label=algorithm_label(algo, config), lw=1.4)
+            ax.fill_between(steps, mean - std, mean + std, color=colors(i), alpha=0.15)
+        counts = sorted({sum(r["dataset"] == dataset and r["algo"] == a for r in results) for a in report_order(config)} - {0})
+        ax.set_title(f"{dataset} (n = {'–'.join(str(c) for c in dict.fromkeys([counts[0], counts[-1]]))} seeds)")
+        ax.set_xlabel("gradient steps")
+        ax.set_ylabel("normalised score")
+        ax.grid(alpha=0.3)
+    # One legend under the panels: inside a panel it hides the curves.
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(4, max(1, len(labels))), fontsize=9, frameon=False)
+    fig.suptitle(
+        f"{config.name}: {config.steps} steps, evaluation every {config.eval_every} ({config.eval_episodes} episodes)"
+    )
+    legend_height = (0.12 + 0.03 * (len(labels) // 4)) / n_rows
+    fig.tight_layout(rect=(0.0, legend_height, 1.0, 1.0))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def stale_defaults(results: Sequence[dict[str, Any]], config: ScoresConfig | None = None) -> list[str]:
+    """One line per in-package run whose recorded class defaults differ from the current code's.
+
+    Such a run is still reported (it finished, and its settings are stored with it), but it is not what the
+    current defaults would give; running the grid command again redoes it.
+    """
+    lines = []
+    current: dict[str, dict[str, Any]] = {}
+    for result in results:
+        algo = result["algo"]
+        if not is_in_package(algo, config):
+            continue
+        class_name = algorithm_spec(algo, config)["class"]
+        now = current.setdefault(class_name, constructor_defaults(class_name))
+        then = result.get("defaults", {})
+        changed = [f"{k} = {then[k]!r} (now {v!r})" for k, v in now.items() if k in then and then[k] != v]
+        missing = [k for k in now if k not in then]
+        if missing:
+            shown = ", ".join(missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
+            changed.append(f"not recorded: {shown}")
+        if changed:
+            lines.append(f"- {result['dataset']} {algorithm_label(algo, config)} seed {result['seed']}: " + "; ".join(changed))
+    return lines
+
+
+def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plot_name: str = "curves.png") -> str:
+    """The report: budget, table, where DCRL loses and the curves, all from ``results``."""
+    rows = summarize(results, config)
+    losses = where_dcrl_loses(rows) or ["- nowhere in this table."]
+    stale = stale_defaults(results, config)
+    if stale:
+        stale = [
+            "",
+            "Runs made with other class defaults than the current code's (they are in the table; the grid command "
+            "redoes them):",
+            "",
+            *stale,
+        ]
+    return "\n".join(
+        [
+            f"**Configuration `{config.name}`**: {config.steps:,} gradient steps per run, an evaluation every "
+            f"{config.eval_every:,} steps on {config.eval_episodes} episodes; the score of a run is the mean "
+            f"D4RL-normalised score of its last {config.final_evaluations} evaluations; cells give mean ± std over "
+            "the seeds (n = number of seeds). The best cell of each row is in bold.",
+            "",
+            config.description,
+            "",
+            markdown_table(config, rows),
+            *stale,
+            "",
+            "Best evaluation of a run (mean ± std over the seeds): an optimistic figure, since it picks the best of "
+            f"{config.steps // config.eval_every} noisy evaluations; shown beside the score, not in place of it.",
+            "",
+            markdown_table(config, rows, column="best"),
+            *(["", *config.notes] if config.notes else []),
+            "",
+            "Where DCRL loses (the better of DCRL-DFG and DCRL-DFI below another algorithm's mean):",
+            "",
+            *losses,
+            "",
+            f"![learning curves]({plot_name})",
+            "",
+            "Training time of a run and its gradient steps per second (mean over its seeds; evaluations excluded, "
+            "one torch thread):",
+            "",
+            markdown_table(config, rows, column="time"),
+            "",
+            "Settings of each algorithm in this configuration:",
+            "",
+            hyperparameter_table(config),
+            "",
+        ]
+    )
+
+
+def write_report(
+    config: ScoresConfig, results: Sequence[dict[str, Any]], out: str | Path, docs: str | Path | None = None
+) -> Path:
+    """Write ``report.md``, ``scores.csv`` (per cell), ``runs.csv`` (per run), ``results.json`` and
+    ``curves.png`` into ``out``; with ``docs``, also ``docs/_static/scores-<name>.{md,png}`` for the docs page.
+
+    :raises ValueError: when there are no finished runs to report
+    """
+    if not results:
+        raise ValueError(f"No finished runs of configuration {config.name!r} ({config.budget}) in {out}.")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = summarize(results, config)
+    with (out / "scores.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    run_fields = ["dataset", "algo", "seed", "steps", "eval_every", "eval_episodes", "final_score", "best_score"]
+    run_fields += ["final_return", "train_seconds", "steps_per_second"]
+    with (out / "runs.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=run_fields, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(results)
+    (out / "results.json").write_text(
+        json.dumps({"config": dataclasses.asdict(config), "cells": rows, "runs": list(results)}, indent=1)
+    )
+    plot_curves(config, results, out / "curves.png")
+    report = out / "report.md"
+    report.write_text(report_markdown(config, results))
+    if docs is not None:
+        static = Path(docs) / "_static"
+        plot_curves(config, results, static / f"scores-{config.name}.png")
+        (static / f"scores-{config.name}.md").write_text(report_markdown(config, results, f"scores-{config.name}.png"))
+    return report
+
+

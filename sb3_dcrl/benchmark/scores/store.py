@@ -1,0 +1,156 @@
+"""Where the grid's runs live: one folder per (dataset, algorithm, seed), its settings, lock and checkpoints.
+
+A run folder holds ``settings.json`` (what defines the run), ``evaluations.jsonl`` (one line per
+evaluation), ``checkpoint.json`` and ``checkpoints/`` (the last complete checkpoint, see
+:func:`sb3_dcrl.benchmark.peers.write_checkpoint`), ``running.lock`` while a process trains it, and
+``result.json`` once it has finished. The run-log format itself is in :mod:`sb3_dcrl.benchmark.peers`,
+which the d3rlpy side shares.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from sb3_dcrl.benchmark import peers
+from sb3_dcrl.benchmark.scores.config import ScoresConfig, algorithm_spec, is_in_package
+
+#: Marks a run folder while a process trains it: two processes on one run would mix their evaluations.
+LOCK_FILE = "running.lock"
+#: The settings a run was started with; a run folder with other settings starts again from step 0.
+SETTINGS_FILE = "settings.json"
+
+
+def run_dir(out: str | Path, config: ScoresConfig, label: str, algo: str, seed: int) -> Path:
+    """Log folder of one run."""
+    return Path(out) / "runs" / label / algo / config.budget / f"seed{seed}"
+
+
+def in_package_classes() -> dict[str, type]:
+    """The classes an in-package run can train, by name."""
+    from sb3_dcrl import DCRL_DFG, DCRL_DFI
+    from sb3_dcrl.benchmark.bc import BehaviorCloning
+
+    return {"DCRL_DFG": DCRL_DFG, "DCRL_DFI": DCRL_DFI, "BehaviorCloning": BehaviorCloning}
+
+
+def constructor_defaults(class_name: str) -> dict[str, Any]:
+    """The scalar default arguments of an in-package algorithm: a changed default makes stored runs stale."""
+    cls = in_package_classes()[class_name]
+    defaults: dict[str, Any] = {}
+    # A class passes its bases' arguments through **kwargs: their defaults are its defaults too.
+    for klass in reversed([k for k in cls.__mro__ if k.__module__.startswith("sb3_dcrl.")]):
+        defaults.update(
+            (name, p.default)
+            for name, p in inspect.signature(klass).parameters.items()
+            if isinstance(p.default, (bool, int, float, str)) and not name.startswith("_")
+        )
+    defaults.update(getattr(cls, "fixed_arguments", {}))
+    return defaults
+
+
+def run_settings(config: ScoresConfig, dataset: Any, algo: str, seed: int) -> dict[str, Any]:
+    """Everything that defines a run (for in-package algorithms their defaults too); a stored run with other
+    settings is redone.
+
+    :param dataset: the run's :class:`~sb3_dcrl.benchmark.scores.grid.DatasetInfo`
+    """
+    spec = algorithm_spec(algo, config)
+    defaults = constructor_defaults(spec["class"]) if is_in_package(algo, config) else {}
+    return {
+        "dataset": dataset.label,
+        "dataset_spec": dataset.spec,
+        "env_id": dataset.env_id,
+        "algo": algo,
+        "seed": seed,
+        "steps": config.steps,
+        "eval_every": config.eval_every,
+        "eval_episodes": config.eval_episodes,
+        "hyperparameters": {**spec["kwargs"], **config.algorithm_kwargs.get(algo, {})},
+        **({"defaults": defaults} if defaults else {}),
+    }
+
+
+def is_finished(folder: Path, settings: dict[str, Any]) -> bool:
+    """Whether the run in ``folder`` has finished with these settings."""
+    done = peers.read_result(folder)
+    return done is not None and done.get("settings") == settings
+
+
+def start_or_resume(folder: Path, settings: dict[str, Any]) -> None:
+    """Prepare a run folder: keep its checkpoint when it was started with the same settings, else clear it."""
+    path = folder / SETTINGS_FILE
+    if not path.exists() or json.loads(path.read_text()) != settings:
+        peers.reset_run(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(settings, indent=1))
+
+
+def claim_run(folder: Path) -> int | None:
+    """Take the run folder for this process; returns ``None`` when taken, else the pid that holds it.
+
+    A lock left by a process that no longer exists (killed, machine restarted) is taken over.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / LOCK_FILE
+    for _ in range(2):
+        try:
+            handle = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                owner = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                owner = 0
+            if owner > 0 and owner != os.getpid() and _process_exists(owner):
+                return owner
+            lock.unlink(missing_ok=True)  # stale: its process is gone
+            continue
+        with os.fdopen(handle, "w") as stream:
+            stream.write(str(os.getpid()))
+        return None
+    raise RuntimeError(f"could not take the lock {lock}")
+
+
+def release_run(folder: Path) -> None:
+    """Give the run folder back (see :func:`claim_run`)."""
+    (folder / LOCK_FILE).unlink(missing_ok=True)
+
+
+def _process_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # it exists, owned by someone else
+    return True
+
+
+# ---------------------------------------------------------------------------------------------- in-package checkpoints
+def save_in_package(model: Any, prefix: Path) -> None:
+    """Write an in-package model's checkpoint files (:func:`sb3_dcrl.common.checkpoint.save_checkpoint`,
+    or BC's own ``<prefix>.bc.pt``)."""
+    from sb3_dcrl.benchmark.bc import BehaviorCloning
+    from sb3_dcrl.common.checkpoint import save_checkpoint
+
+    if isinstance(model, BehaviorCloning):
+        model.save_checkpoint(str(prefix) + ".bc.pt")
+    else:
+        save_checkpoint(model, prefix)
+
+
+def load_in_package(class_name: str, prefix: Path, env: Any, data: Any) -> Any:
+    """The model of a checkpoint written by :func:`save_in_package`, with the dataset attached and every
+    random generator as it was."""
+    from sb3_dcrl.common.checkpoint import load_checkpoint
+
+    cls = in_package_classes()[class_name]
+    if class_name == "BehaviorCloning":
+        model = cls(data, env.action_space)
+        model.load_checkpoint(str(prefix) + ".bc.pt")
+    else:
+        model = load_checkpoint(cls, prefix, env=env, dataset=data)
+    return model

@@ -1,0 +1,220 @@
+"""Runs that survive interruption: checkpoints, exact resume, the run lock's race, a grid killed mid-run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+import torch as th
+
+from sb3_dcrl import DCRL_DFG
+from sb3_dcrl.benchmark import peers
+from sb3_dcrl.benchmark import scores as bs
+from sb3_dcrl.benchmark.scores import grid
+from sb3_dcrl.common.checkpoint import load_checkpoint, save_checkpoint
+from sb3_dcrl.datasets.loaders import save_npz
+from sb3_dcrl.envs import toy_car
+
+
+@pytest.fixture(scope="module")
+def toycar_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "toycar-resume.npz"
+    save_npz(toy_car.generate_dataset(1500, positive_fraction=0.5, seed=0), path)
+    return path
+
+
+def config_for(path: Path, algorithms: list[str], **overrides) -> bs.ScoresConfig:
+    values = {
+        "name": "resume",
+        "datasets": [str(path)],
+        "envs": {str(path): toy_car.ENV_ID},
+        "algorithms": algorithms,
+        "seeds": [0],
+        "steps": 30,
+        "eval_every": 10,
+        "eval_episodes": 1,
+        "final_evaluations": 1,
+        "variants": {
+            "dfg_sync": {"class": "DCRL_DFG", "kwargs": {"prefetch": False}},
+            "dfg_prefetch": {"class": "DCRL_DFG", "kwargs": {"prefetch": True}},
+        },
+    }
+    values.update(overrides)
+    return bs.ScoresConfig(**values)
+
+
+def policy_tensors(checkpoint_zip: Path) -> dict[str, th.Tensor]:
+    """The networks and optimiser states stored in an SB3 zip."""
+    tensors = {}
+    with zipfile.ZipFile(checkpoint_zip) as archive:
+        for name in archive.namelist():
+            if name.endswith(".pth"):
+                with archive.open(name) as f:
+                    state = th.load(f, weights_only=True)
+                tensors.update({f"{name}:{k}": v for k, v in _flatten(state)})
+    return tensors
+
+
+def _flatten(state, prefix=""):
+    if isinstance(state, th.Tensor):
+        yield prefix, state
+    elif isinstance(state, dict):
+        for key, value in state.items():
+            yield from _flatten(value, f"{prefix}/{key}")
+    elif isinstance(state, (list, tuple)):
+        for i, value in enumerate(state):
+            yield from _flatten(value, f"{prefix}/{i}")
+
+
+def final_model(folder: Path) -> Path:
+    record = peers.read_checkpoint(folder)
+    assert record is not None
+    return Path(str(record["prefix"]) + ".zip")
+
+
+def stop_at_second_evaluation(monkeypatch):
+    """Make the run fail at its second evaluation, after its first checkpoint (as a kill would)."""
+    original, calls = peers.evaluate_returns, []
+
+    def evaluate(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt("stopped")  # not an Exception: nothing after it runs, like a kill
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(grid.peers, "evaluate_returns", evaluate)
+
+
+@pytest.mark.parametrize("algo", ["dfg_sync", "bc"])
+def test_a_stopped_run_resumes_to_the_same_networks_and_evaluations(toycar_file, tmp_path, monkeypatch, algo):
+    config = config_for(toycar_file, [algo])
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    bs.run_scores(config, whole, progress=False)
+
+    with monkeypatch.context() as patch:
+        stop_at_second_evaluation(patch)
+        with pytest.raises(KeyboardInterrupt):
+            bs.run_scores(config, parts, progress=False)
+    folder = bs.run_dir(parts, config, "toycar-resume", algo, 0)
+    assert peers.read_result(folder) is None and peers.read_checkpoint(folder)["step"] == 10
+    # The interrupted run left its lock behind, as a killed process does; the next call takes it over.
+    (folder / bs.LOCK_FILE).write_text("999999999")
+    bs.run_scores(config, parts, progress=False)
+
+    done = bs.run_dir(whole, config, "toycar-resume", algo, 0)
+    assert peers.read_result(folder)["resumed_at"] == 10
+    evaluations = [(e["step"], e["returns"]) for e in peers.read_evaluations(folder)]
+    assert evaluations == [(e["step"], e["returns"]) for e in peers.read_evaluations(done)]
+    if algo == "bc":
+        first = th.load(str(peers.read_checkpoint(done)["prefix"]) + ".bc.pt", weights_only=True)
+        second = th.load(str(peers.read_checkpoint(folder)["prefix"]) + ".bc.pt", weights_only=True)
+        assert all(th.equal(first["net"][k], second["net"][k]) for k in first["net"])
+        return
+    first, second = policy_tensors(final_model(done)), policy_tensors(final_model(folder))
+    assert first.keys() == second.keys() and len(first) > 10
+    assert all(th.equal(first[k], second[k]) for k in first), "resumed networks differ from the uninterrupted run"
+
+
+def test_with_prefetch_the_resumed_run_is_the_same_too(toycar_file, tmp_path):
+    """Each evaluation ends a ``learn()`` call, which drops the queued batch; a resumed run draws the same."""
+    config = config_for(toycar_file, ["dfg_prefetch"], steps=20)
+    bs.run_scores(config, tmp_path / "whole", progress=False)
+    folder = bs.run_dir(tmp_path / "whole", config, "toycar-resume", "dfg_prefetch", 0)
+    first = policy_tensors(final_model(folder))
+    env = gym.make(toy_car.ENV_ID)
+    data = grid._load(str(toycar_file))
+    model = DCRL_DFG("MlpPolicy", env, dataset=data, seed=0, prefetch=True)
+    model.learn(10)
+    save_checkpoint(model, tmp_path / "ckpt")
+    resumed = load_checkpoint(DCRL_DFG, tmp_path / "ckpt", env=env, dataset=data)
+    resumed.learn(10, reset_num_timesteps=False)
+    save_checkpoint(resumed, tmp_path / "end")
+    second = policy_tensors(tmp_path / "end.zip")
+    assert all(th.equal(first[k], second[k]) for k in first)
+
+
+def test_a_checkpoint_stopped_mid_write_leaves_the_previous_one_whole(tmp_path):
+    def save_good(prefix: Path) -> None:
+        Path(f"{prefix}.zip").write_bytes(b"model")
+        Path(f"{prefix}.state.pt").write_bytes(b"state")
+
+    peers.write_checkpoint(tmp_path, 10, save_good, [{"step": 10, "returns": [1.0], "seconds": 1.0}], 1.0)
+
+    def save_torn(prefix: Path) -> None:
+        Path(f"{prefix}.zip").write_bytes(b"half a mod")
+        raise OSError("disk full")  # or a kill: the pointer is never replaced
+
+    with pytest.raises(OSError):
+        peers.write_checkpoint(tmp_path, 20, save_torn, [], 2.0)
+    record = peers.read_checkpoint(tmp_path)
+    assert record["step"] == 10 and record["evaluations"][0]["returns"] == [1.0]
+    assert Path(f"{record['prefix']}.zip").read_bytes() == b"model"
+    # The next complete checkpoint replaces the pointer and removes every other file.
+    peers.write_checkpoint(tmp_path, 30, save_good, [], 3.0)
+    assert sorted(p.name for p in (tmp_path / peers.CHECKPOINT_DIR).iterdir()) == [
+        "step000000030.state.pt",
+        "step000000030.zip",
+    ]
+    # No temporary file of the pointer is left behind.
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_a_run_finished_by_another_process_after_planning_is_not_trained_again(toycar_file, tmp_path, monkeypatch):
+    config = config_for(toycar_file, ["bc"])
+    (cell,), _ = grid.plan_cells(config, tmp_path, None)
+    settings = bs.run_settings(config, cell.info, "bc", 0)
+    cell.folder.mkdir(parents=True)
+    peers.write_result(cell.folder, {"settings": settings, "reference_scores": [0.0, 1.0]})
+    monkeypatch.setattr(grid, "train_in_package", lambda *a, **k: pytest.fail("trained a finished run"))
+    assert grid.run_cell(config, cell, None) == "finished"
+
+
+def test_a_changed_setting_starts_the_run_again(toycar_file, tmp_path):
+    config = config_for(toycar_file, ["bc"])
+    (cell,), _ = grid.plan_cells(config, tmp_path, None)
+    settings = bs.run_settings(config, cell.info, "bc", 0)
+    bs.store.start_or_resume(cell.folder, settings)
+    peers.write_checkpoint(cell.folder, 10, lambda prefix: Path(f"{prefix}.bc.pt").write_bytes(b"x"), [], 1.0)
+    bs.store.start_or_resume(cell.folder, settings)
+    assert peers.read_checkpoint(cell.folder) is not None
+    bs.store.start_or_resume(cell.folder, {**settings, "steps": 99})
+    assert peers.read_checkpoint(cell.folder) is None
+
+
+@pytest.mark.slow
+def test_a_grid_killed_mid_run_finishes_without_redoing_or_losing_work(toycar_file, tmp_path):
+    config = config_for(toycar_file, ["bc", "dfg_sync"], steps=60)
+    config_file = tmp_path / "grid.json"
+    config_file.write_text(json.dumps({k: v for k, v in vars(config).items()}))
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "sb3_dcrl.benchmark", "scores", "--config", str(config_file), "--out", str(out)]
+    command.append("--no-progress")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    dfg = bs.run_dir(out, config, "toycar-resume", "dfg_sync", 0)
+    deadline = time.time() + 600
+    while time.time() < deadline:
+        record = peers.read_checkpoint(dfg) if (dfg / peers.CHECKPOINT_FILE).exists() else None
+        if record is not None and record["step"] >= 20:
+            break
+        time.sleep(0.2)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    bc_result = bs.run_dir(out, config, "toycar-resume", "bc", 0) / peers.RESULT_FILE
+    finished_at = bc_result.stat().st_mtime_ns
+    assert peers.read_result(dfg) is None
+
+    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "1 runs to do, 1 already finished" in done.stdout
+    assert bc_result.stat().st_mtime_ns == finished_at
+    assert [e["step"] for e in peers.read_evaluations(dfg)] == [10, 20, 30, 40, 50, 60]
+    assert peers.read_result(dfg)["resumed_at"] >= 20
