@@ -209,28 +209,20 @@ def test_d4rl_layout_without_timeouts_key(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize("suffix", [".hdf5", ".npz"])
-def test_loaders_refuse_missing_keys(tmp_path, suffix):
+@pytest.mark.parametrize("field", ["actions", "rewards"])
+def test_loaders_refuse_missing_keys_and_length_mismatch(tmp_path, suffix, field):
+    """A missing ``actions`` key and ``rewards`` two entries short: the error names the field."""
     arrays = _toy_dataset().to_dict()
-    del arrays["actions"]
+    if field == "actions":
+        del arrays["actions"]
+    else:
+        arrays["rewards"] = arrays["rewards"][:-2]
     path = tmp_path / f"bad{suffix}"
     if suffix == ".npz":
         np.savez(path, **arrays)
     else:
         _write_d4rl_file(path, arrays)
-    with pytest.raises(DatasetError, match="actions"):
-        load_dataset(path)
-
-
-@pytest.mark.parametrize("suffix", [".hdf5", ".npz"])
-def test_loaders_refuse_length_mismatch(tmp_path, suffix):
-    arrays = _toy_dataset().to_dict()
-    arrays["rewards"] = arrays["rewards"][:-2]
-    path = tmp_path / f"bad{suffix}"
-    if suffix == ".npz":
-        np.savez(path, **arrays)
-    else:
-        _write_d4rl_file(path, arrays)
-    with pytest.raises(DatasetError, match="rewards"):
+    with pytest.raises(DatasetError, match=field):
         load_dataset(path)
 
 

@@ -271,13 +271,8 @@ def collect_dataset(
     act: ActFn,
     n_transitions: int | None = None,
     n_episodes: int | None = None,
-    seed: int | None = None,
-    reset_seed: Callable[[int, int], int | None] | None = None,
     metadata: dict[str, Any] | None = None,
-    progress_bar: bool = False,
-    desc: str | None = None,
-    time_limit_s: float | None = None,
-    close: bool = True,
+    **kwargs: Any,
 ) -> OfflineDataset:
     """Roll out ``act`` in ``env`` and return the transitions as an :class:`OfflineDataset`.
 
@@ -293,24 +288,10 @@ def collect_dataset(
     :param act: ``act(observations, episodes) -> actions``, see :data:`ActFn`
     :param n_transitions: transition budget
     :param n_episodes: episode budget (when both are given, the first reached stops)
-    :param seed: environment ``i``'s first episode is reset with ``seed + i``, later ones unseeded
-    :param reset_seed: ``reset_seed(env_index, episode) -> seed`` instead of ``seed``'s rule
     :param metadata: the dataset's metadata; ``last_episode_cut`` (and ``time_limit_hit``) is added
-    :param progress_bar: show a tqdm bar
-    :param desc: its label
-    :param time_limit_s: stop after this many seconds with the finished episodes (at least one)
-    :param close: close the environments at the end
+    :param kwargs: the other arguments of :func:`rollout`: ``seed`` (environment ``i``'s first
+        episode is reset with ``seed + i``, later ones unseeded), ``reset_seed(env_index, episode)``
+        instead of that rule, ``progress_bar``, ``desc``, ``time_limit_s`` (stop after that many
+        seconds with the finished episodes) and ``close``
     """
-    run = rollout(
-        env,
-        act,
-        n_transitions,
-        n_episodes,
-        seed=seed,
-        reset_seed=reset_seed,
-        progress_bar=progress_bar,
-        desc=desc,
-        time_limit_s=time_limit_s,
-        close=close,
-    )
-    return run.to_dataset(metadata)
+    return rollout(env, act, n_transitions, n_episodes, **kwargs).to_dataset(metadata)

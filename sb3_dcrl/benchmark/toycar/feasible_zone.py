@@ -20,17 +20,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 
-from sb3_dcrl.benchmark.toycar.zones import (
-    ScoreFn,
-    auroc,
-    labelled_pairs,
-    make_model,
-    plot_zones,
-    raw_distance_scorer,
-    train_q_ensemble,
-    zone_agreement,
-    zone_slices,
-)
+from sb3_dcrl.benchmark.toycar import zones
 from sb3_dcrl.datasets import OfflineDataset, load_dataset
 from sb3_dcrl.envs import toy_car
 
@@ -52,7 +42,7 @@ def run_zones(
     :param steps: gradient steps of DCRL-DFG (default hyperparameters)
     :param seed: seed of the training, the labelled pairs and the Q-ensemble
     :param q_steps: gradient steps of the Q-ensemble baseline
-    :param n_pairs: ID and OOD pairs (each) for the AUROC, see :func:`labelled_pairs`
+    :param n_pairs: ID and OOD pairs (each) for the AUROC, see :func:`~sb3_dcrl.benchmark.toycar.zones.labelled_pairs`
     :param eval_episodes: evaluation episodes of the trained policy
     :param output: path of the figure
     :param progress_bar: show progress bars
@@ -63,7 +53,7 @@ def run_zones(
     dataset = data.metadata.get("name", "the given dataset") if isinstance(dataset, OfflineDataset) else dataset
     env = gym.make(toy_car.ENV_ID)
     model_kwargs = dict(model_kwargs or {})
-    model = make_model(env, data, "dcrl_dfg", seed, **model_kwargs)
+    model = zones.make_model(env, data, "dcrl_dfg", seed, **model_kwargs)
     start = time.perf_counter()
     model.learn(steps, progress_bar=progress_bar)
     train_seconds = time.perf_counter() - start
@@ -75,24 +65,26 @@ def run_zones(
     evaluation = toy_car.evaluate_policy(policy, eval_episodes, seed=1000 + seed)
     visited_d = constraint.distance(evaluation["observations"], evaluation["actions"])
 
-    slices = zone_slices(model, data, constraint)
+    slices = zones.zone_slices(model, data, constraint)
     settings = ", ".join(f"{k}={v}" for k, v in model_kwargs.items())
-    plot_zones(slices, output, title=f"DCRL-DFG ({settings or 'defaults'}) on {dataset}, {steps} gradient steps, seed {seed}")
+    zones.plot_zones(
+        slices, output, title=f"DCRL-DFG ({settings or 'defaults'}) on {dataset}, {steps} gradient steps, seed {seed}"
+    )
 
-    pairs = labelled_pairs(data, constraint, n_pairs, seed=seed)
-    q_score = train_q_ensemble(data, policy, steps=q_steps, seed=seed, progress_bar=progress_bar)
-    scorers: dict[str, ScoreFn] = {
+    pairs = zones.labelled_pairs(data, constraint, n_pairs, seed=seed)
+    q_score = zones.train_q_ensemble(data, policy, steps=q_steps, seed=seed, progress_bar=progress_bar)
+    scorers: dict[str, zones.ScoreFn] = {
         "dff": model.feasibility,
-        "raw_distance": raw_distance_scorer(data),
+        "raw_distance": zones.raw_distance_scorer(data),
         "q_ensemble_std": q_score,
     }
     ood = pairs["ood"]
     results: dict[str, Any] = {}
     for name, scorer in scorers.items():
         s = np.asarray(scorer(pairs["observations"], pairs["actions"]), dtype=np.float64)
-        results[name] = {"all": auroc(s[~ood], s[ood])}
+        results[name] = {"all": zones.auroc(s[~ood], s[ood])}
         for kind, mask in (("action_noise_only", ~pairs["state_noise"]), ("state_and_action_noise", pairs["state_noise"])):
-            results[name][kind] = auroc(s[~ood & mask], s[ood & mask])
+            results[name][kind] = zones.auroc(s[~ood & mask], s[ood & mask])
     f_values = model.feasibility(pairs["observations"], pairs["actions"])
     summary = {
         "dataset": dataset,
@@ -110,7 +102,7 @@ def run_zones(
             "ood_with_F_gt_0": float((f_values[ood] > 0).mean()),
         },
         "data_states_in_zone": float((model.state_feasibility(data.observations) <= 0).mean()),
-        "zone_agreement": zone_agreement(slices),
+        "zone_agreement": zones.zone_agreement(slices),
         "evaluation": {k: v for k, v in evaluation.items() if not isinstance(v, np.ndarray)}
         | {"ood_rate": float((visited_d > constraint.epsilon).mean())},
         "figure": str(output),
