@@ -1,7 +1,9 @@
 """RL-Zoo entry points (``zoo_plugins``): train, enjoy, record_video, optimize and plots through the CLI.
 
-The runs use the shipped ``hyperparams/dcrl_dfg.yml`` with small networks and batches
-(``-params``) so that the whole file takes about a minute and a half on the 2-core machine.
+The runs use the shipped ``hyperparams/dcrl_dfg.yml`` (read by default: no ``--conf-file``) with
+small networks and batches (``-params``) so that the whole file takes about a minute and a half on
+the 2-core machine. A ``slow`` test builds a wheel, installs it into a target folder and runs
+``train`` and ``enjoy`` from there, without ``--conf-file``.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 import inspect
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -78,9 +81,8 @@ def zoo_args(algo: str, log_folder: Path) -> list[str]:
 
 
 def train_args(log_folder: Path, *extra: str) -> list[str]:
-    """``zoo_plugins.train`` with the shipped dcrl_dfg.yml, one torch thread and a fixed seed."""
-    conf = ["--conf-file", str(ROOT / "hyperparams" / "dcrl_dfg.yml")]
-    return ["-m", "zoo_plugins.train", *zoo_args("dcrl_dfg", log_folder), *conf, "--num-threads", "1", "--seed", "0", *extra]
+    """``zoo_plugins.train`` with the packaged dcrl_dfg.yml (the default conf), one torch thread and a fixed seed."""
+    return ["-m", "zoo_plugins.train", *zoo_args("dcrl_dfg", log_folder), "--num-threads", "1", "--seed", "0", *extra]
 
 
 @pytest.fixture(scope="module")
@@ -109,6 +111,8 @@ def test_register_adds_algorithms_and_samplers() -> None:
 
 def test_train_writes_zoo_files(trained: tuple[Path, Path, str]) -> None:
     logs, tb, stdout = trained
+    # No --conf-file: the package's own file, not rl_zoo3/hyperparams/dcrl_dfg.yml (which does not exist).
+    assert f"Loading hyperparameters from: {ROOT / 'zoo_plugins' / 'hyperparams' / 'dcrl_dfg.yml'}" in stdout
     run_dir = logs / "dcrl_dfg" / f"{ENV_ID}_1"
     assert (run_dir / f"{ENV_ID}.zip").is_file() and (run_dir / "best_model.zip").is_file()
     for step in range(SAVE_FREQ, TRAIN_STEPS + 1, SAVE_FREQ):
@@ -215,7 +219,7 @@ def test_optimize_two_trials(tmp_path: Path) -> None:
 def _train_in_process(monkeypatch: pytest.MonkeyPatch, log_folder: Path, env_id: str, *extra: str) -> None:
     from zoo_plugins.train import main
 
-    args = ["--algo", "dcrl_dfg", "--env", env_id, "--conf-file", str(ROOT / "hyperparams" / "dcrl_dfg.yml")]
+    args = ["--algo", "dcrl_dfg", "--env", env_id]  # the packaged dcrl_dfg.yml, by default
     monkeypatch.setattr(sys, "argv", ["train", *args, "-f", str(log_folder), "-n", "10", *extra])
     main()
 
@@ -272,7 +276,11 @@ def constructor_arguments(algo_class: type) -> set[str]:
 @pytest.mark.parametrize("algo", ["dcrl_dfg", "dcrl_dfi"])
 def test_hyperparams_files(algo: str) -> None:
     """Every entry names a dataset and passes only arguments of the algorithm (checked once it exists)."""
-    entries = yaml.safe_load((ROOT / "hyperparams" / f"{algo}.yml").read_text())
+    from zoo_plugins import default_conf_file
+
+    # The packaged file (what train reads without --conf-file) is the repository's hyperparams/ file.
+    assert default_conf_file(algo).read_text() == (ROOT / "hyperparams" / f"{algo}.yml").read_text()
+    entries = yaml.safe_load(default_conf_file(algo).read_text())
     assert {"ToyCarTracking-v0", "Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5"} <= set(entries)
     assert entries["ToyCarTracking-v0"]["dataset"] == "toycar-p50"
     for task in ("hopper", "halfcheetah", "walker2d", "ant"):
@@ -323,3 +331,143 @@ def test_dfi_trains_through_the_zoo(tmp_path: Path) -> None:
     assert np.load(run_dir / "evaluations.npz")["timesteps"].tolist() == [100, 200]
     model = sb3_dcrl.DCRL_DFI.load(run_dir / f"{ENV_ID}.zip")
     assert model.dynamics_model is not None and model.dynamics_model.is_fitted and model.replay_buffer is None
+
+
+def test_default_conf_file() -> None:
+    from zoo_plugins import HYPERPARAMS_DIR, default_conf_file
+
+    assert default_conf_file("dcrl_dfi") == HYPERPARAMS_DIR / "dcrl_dfi.yml"
+    # setup.cfg ships this folder: zoo_plugins/hyperparams is a link to the source folder, hyperparams/.
+    assert HYPERPARAMS_DIR.resolve() == (ROOT / "hyperparams").resolve()
+    with pytest.raises(ValueError, match="not an algorithm of sb3-dcrl"):
+        default_conf_file("td3")
+
+
+def test_an_explicit_conf_file_is_kept(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """--conf-file still wins over the packaged file (its entry names a dataset that does not exist)."""
+    conf = tmp_path / "mine.yml"
+    conf.write_text(f"{ENV_ID}:\n  dataset: zoo-test-not-a-dataset\n  n_timesteps: 10\n  policy: 'MlpPolicy'\n")
+    with pytest.raises(SystemExit) as info:
+        _train_in_process(monkeypatch, tmp_path / "logs", ENV_ID, "--conf-file", str(conf))
+    assert "zoo-test-not-a-dataset" in str(info.value.code) and str(conf) in str(info.value.code)
+
+
+#: Run an entry point with rl_zoo3 (or optuna) impossible to import, as without the zoo extra.
+WITHOUT_ZOO = """
+import runpy, sys
+sys.modules[sys.argv[1]] = None  # import raises ImportError
+module = sys.argv[2]
+sys.argv = [module, "--algo", "dcrl_dfg", "--env", "ToyCarTracking-v0"]
+runpy.run_module(module, run_name="__main__", alter_sys=True)
+"""
+
+
+@pytest.mark.parametrize(
+    ("missing", "entry_point"),
+    [("rl_zoo3", "zoo_plugins.train"), ("rl_zoo3", "zoo_plugins.enjoy"), ("optuna", "zoo_plugins.record_video")],
+)
+def test_without_the_zoo_extra_the_entry_points_name_it(tmp_path: Path, missing: str, entry_point: str) -> None:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), OMP_NUM_THREADS="1")
+    result = subprocess.run(
+        [sys.executable, "-c", WITHOUT_ZOO, missing, entry_point],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    assert result.stderr.strip().splitlines()[-1] == (
+        f"error: python -m {entry_point} needs the 'zoo' extra ({missing} is not installed): pip install \"sb3-dcrl[zoo]\""
+    )
+
+
+@pytest.mark.parametrize(
+    ("environ", "platform", "chosen"),
+    [
+        ({}, "linux", "egl"),  # headless: EGL
+        ({"DISPLAY": ":0"}, "linux", None),  # a display: MuJoCo's default (GLFW)
+        ({"WAYLAND_DISPLAY": "wayland-0"}, "linux", None),
+        ({"MUJOCO_GL": "osmesa"}, "linux", None),  # the user's choice is kept
+        ({}, "darwin", None),
+    ],
+)
+def test_choose_gl_backend(monkeypatch: pytest.MonkeyPatch, environ: dict, platform: str, chosen: str | None) -> None:
+    from zoo_plugins.record_video import choose_gl_backend
+
+    monkeypatch.setattr(sys, "platform", platform)
+    before = dict(environ)
+    assert choose_gl_backend(environ) == chosen
+    assert environ == ({**before, "MUJOCO_GL": chosen} if chosen else before)
+
+
+def _hopper_run(log_folder: Path) -> None:
+    """A DCRL_DFG model of Hopper-v5 (2 gradient steps on random transitions) where the zoo looks for it."""
+    import gymnasium as gym
+
+    from sb3_dcrl.datasets import OfflineDataset
+
+    rng = np.random.default_rng(0)
+    n = 400
+    data = OfflineDataset(
+        observations=rng.normal(size=(n, 11)),
+        actions=rng.uniform(-1, 1, (n, 3)),
+        rewards=rng.normal(size=n),
+        next_observations=rng.normal(size=(n, 11)),
+        terminals=np.zeros(n, bool),
+        timeouts=np.arange(n) % 100 == 99,
+    )
+    model = DCRL_DFG("MlpPolicy", gym.make("Hopper-v5"), dataset=data, batch_size=32, policy_kwargs={"net_arch": [16, 16]})
+    model.learn(2)
+    model.save(log_folder / "dcrl_dfg" / "Hopper-v5_1" / "Hopper-v5.zip")
+
+
+def test_record_video_of_a_mujoco_env_without_a_display(tmp_path: Path) -> None:
+    """Hopper renders through OpenGL: with no display and MUJOCO_GL unset, record_video picks EGL."""
+    import ctypes.util
+
+    logs, videos = tmp_path / "logs", tmp_path / "videos"
+    _hopper_run(logs)
+    env = {key: value for key, value in os.environ.items() if key not in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL")}
+    env.update(PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), OMP_NUM_THREADS="1")
+    args = ["-m", "zoo_plugins.record_video", "--algo", "dcrl_dfg", "--env", "Hopper-v5", "-f", str(logs), "-n", "20"]
+    result = subprocess.run([sys.executable, *args, "-o", str(videos)], env=env, capture_output=True, text=True, timeout=300)
+    if ctypes.util.find_library("EGL") is not None:
+        assert result.returncode == 0, result.stderr[-3000:]
+        (video,) = videos.glob("*.mp4")
+        assert video.stat().st_size > 1000
+    else:  # no EGL library here: one error line that says what to set
+        assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-3000:]
+        assert result.stderr.strip().splitlines()[-1].startswith("error: rendering needs an OpenGL backend and MUJOCO_GL=egl")
+
+
+@pytest.mark.slow
+def test_train_and_enjoy_from_an_installed_wheel(tmp_path: Path) -> None:
+    """Issue 15's acceptance: a wheel installed into a target folder trains and plays back without --conf-file."""
+    source, wheels, target, work = (tmp_path / name for name in ("source", "wheels", "target", "work"))
+    ignored = shutil.ignore_patterns(".git", ".venv*", "build", "_build", "*.egg-info", "runs", "logs", "__pycache__", "*.zip")
+    shutil.copytree(ROOT, source, symlinks=True, ignore=ignored)  # the link zoo_plugins/hyperparams stays a link
+    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
+    subprocess.run(
+        [*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", str(wheels), str(source)], check=True, timeout=600
+    )
+    (wheel,) = wheels.glob("sb3_dcrl-*.whl")
+    subprocess.run([*pip, "install", "--no-deps", "--target", str(target), str(wheel)], check=True, timeout=600)
+    assert (target / "zoo_plugins" / "hyperparams" / "dcrl_dfg.yml").is_file()
+    assert not (target / "zoo_plugins" / "hyperparams").is_symlink()
+
+    work.mkdir()
+    # Only the installed copy: not the repository (the editable install's finder comes after PYTHONPATH).
+    env = dict(os.environ, PYTHONPATH=str(target), OMP_NUM_THREADS="1", MPLBACKEND="Agg")
+
+    def zoo(entry: str, *args: str) -> str:
+        command = [sys.executable, "-m", f"zoo_plugins.{entry}", "--algo", "dcrl_dfg", "--env", ENV_ID, "-f", "logs", *args]
+        result = subprocess.run(command, cwd=work, env=env, capture_output=True, text=True, timeout=900)
+        assert result.returncode == 0, f"{entry}: {result.stdout[-2000:]}\n{result.stderr[-3000:]}"
+        return result.stdout
+
+    stdout = zoo("train", "-n", "500", "--num-threads", "1")
+    assert f"Loading hyperparameters from: {target / 'zoo_plugins' / 'hyperparams' / 'dcrl_dfg.yml'}" in stdout
+    assert (work / "logs" / "dcrl_dfg" / f"{ENV_ID}_1" / f"{ENV_ID}.zip").is_file()
+    stdout = zoo("enjoy", "-n", "300", "--no-render")
+    assert re.search(r"Mean reward: -?[\d.]+", stdout)
