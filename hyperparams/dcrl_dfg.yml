@@ -1,5 +1,6 @@
 # RL-Zoo hyperparameters of DCRL_DFG (offline): `python -m zoo_plugins.train --algo dcrl_dfg
-# --env ENV --conf-file hyperparams/dcrl_dfg.yml`. See docs/rl_zoo.md.
+# --env ENV` reads this file (shipped in the package as zoo_plugins/hyperparams/dcrl_dfg.yml; pass
+# --conf-file to read another). See docs/rl_zoo.md.
 #
 # - `dataset:` names the training data: a registered name (`toycar-p50`, `hopper-medium-v5`, ...),
 #   a file path (.hdf5 D4RL layout, .npz) or `minari:<id>`. The locomotion names are files in
