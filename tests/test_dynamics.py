@@ -417,3 +417,18 @@ def test_rollout_buffer_extra_fields() -> None:
     np.testing.assert_array_equal(extras["start"][:, 0], 10 * samples.rewards[:, 0])  # rows stay aligned
     with pytest.raises(ValueError, match="extra fields"):
         buffer.add(*_batch(0, 2))
+
+
+def test_one_ensemble_layer_for_the_critic_and_the_dynamics_model() -> None:
+    """EnsembleLinear: nn.Linear's init by default, MBPO's with init_std; members by slice or by index."""
+    from sb3_dcrl.common.ensemble import EnsembleLinear
+
+    uniform = EnsembleLinear(3, 16, 4)
+    assert uniform.weight.shape == (3, 16, 4) and uniform.bias.shape == (3, 1, 4)
+    assert uniform.weight.abs().max() <= 0.25 and uniform.bias.abs().max() > 0  # bound 1/sqrt(16)
+    mbpo = EnsembleLinear(3, 16, 4, weight_decay=0.1, init_std=0.125)
+    assert th.all(mbpo.bias == 0) and 0.05 < float(mbpo.weight.detach().std()) < 0.2
+    x = th.randn(2, 5, 16)
+    th.testing.assert_close(uniform(x, slice(1, 3)), uniform(x, th.tensor([1, 2])))
+    assert uniform(th.randn(3, 5, 16)).shape == (3, 5, 4)
+    th.testing.assert_close(mbpo.decay_loss(), 0.1 * 0.5 * (mbpo.weight**2).sum())

@@ -1,4 +1,4 @@
-"""Probabilistic ensemble dynamics model for DCRL-DFI (DESIGN.md §3).
+"""Probabilistic ensemble dynamics model for DCRL-DFI (docs/design.md).
 
 The model follows PETS / MBPO / MOPO (Chua et al. 2018, Janner et al. 2019, Yu et al. 2020):
 an ensemble of ``n_members`` MLPs, each predicting a diagonal Gaussian over the targets
@@ -16,8 +16,8 @@ best weights are kept when its hold-out MSE improves by more than ``improvement_
 the best weights are restored and the ``n_elites`` members with the lowest hold-out MSE become
 the elites that :meth:`EnsembleDynamicsModel.step` samples from.
 
-All members run in one call: each layer holds stacked weights ``(n_members, in, out)`` and
-applies them with :func:`torch.baddbmm`, which is much faster on CPU than a loop over members.
+All members run in one call (:class:`~sb3_dcrl.common.ensemble.EnsembleLinear`). :meth:`EnsembleDynamicsModel.fit`
+runs in named steps: check the arguments, split and standardise, train an epoch, keep the best members.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from stable_baselines3.common.utils import get_device
 from torch import nn
 from tqdm.auto import tqdm
 
+from sb3_dcrl.common.ensemble import EnsembleLinear
 from sb3_dcrl.common.termination import (
     TerminationFn,
     never_terminate,
@@ -62,52 +63,49 @@ STD_FLOOR = 1e-3
 PREDICT_CHUNK = 8192
 
 
-class EnsembleLinear(nn.Module):
-    """A linear layer for ``n_members`` independent networks, applied with one batched matmul.
+def _mbpo_init_std(fan_in: int) -> float:
+    """MBPO's initialisation of a layer's weights: a truncated normal with std ``1 / (2 sqrt(fan_in))``."""
+    return 1.0 / (2.0 * math.sqrt(fan_in))
 
-    :param in_features: input size of each member
-    :param out_features: output size of each member
-    :param n_members: number of members
-    :param weight_decay: coefficient of ``½‖W‖²`` in :meth:`decay_loss`
-    """
 
-    def __init__(self, in_features: int, out_features: int, n_members: int, weight_decay: float = 0.0) -> None:
-        super().__init__()
-        self.in_features = in_features
-        self.out_features = out_features
-        self.n_members = n_members
-        self.weight_decay = weight_decay
-        self.weight = nn.Parameter(th.empty(n_members, in_features, out_features))
-        self.bias = nn.Parameter(th.zeros(n_members, 1, out_features))
-        # MBPO's initialisation: truncated normal with std 1 / (2 sqrt(fan_in)).
-        nn.init.trunc_normal_(self.weight, std=1.0 / (2.0 * math.sqrt(in_features)))
-
-    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
-        """Apply the layer.
-
-        :param x: ``(n, batch, in_features)`` with ``n = n_members``, or ``n = len(members)``
-        :param members: indices of the members to apply (all when ``None``)
-        :return: ``(n, batch, out_features)``
-        """
-        if members is None:
-            return th.baddbmm(self.bias, x, self.weight)
-        return th.baddbmm(self.bias[members], x, self.weight[members])
-
-    def decay_loss(self) -> th.Tensor:
-        """``weight_decay · ½‖W‖²`` summed over members (TensorFlow's ``l2_loss``, as in MBPO)."""
-        return self.weight_decay * 0.5 * (self.weight**2).sum()
-
-    def extra_repr(self) -> str:
-        return (
-            f"n_members={self.n_members}, in_features={self.in_features}, out_features={self.out_features}, "
-            f"weight_decay={self.weight_decay}"
-        )
+def _holdout_size(n: int, holdout_ratio: float, max_holdout: int) -> int:
+    """Size of the hold-out split of ``n`` transitions: ``holdout_ratio`` of them, at least 1, at most ``max_holdout``."""
+    return max(1, min(int(n * holdout_ratio), max_holdout))
 
 
 def soft_clamp(x: th.Tensor, low: th.Tensor, high: th.Tensor) -> th.Tensor:
     """Clamp ``x`` into ``[low, high]`` with softplus, so the gradient reaches the bounds."""
     x = high - F.softplus(high - x)
     return low + F.softplus(x - low)
+
+
+class _BestMembers:
+    """Each member's best hold-out MSE and weights during :meth:`EnsembleDynamicsModel.fit` (early stopping).
+
+    :param parameters: the members' parameters (leading member dimension), by name
+    :param n_members: ensemble size
+    :param improvement_threshold: relative decrease of a member's MSE that counts as improvement
+    :param device: device of the MSE vector
+    """
+
+    def __init__(
+        self, parameters: list[tuple[str, nn.Parameter]], n_members: int, improvement_threshold: float, device: th.device
+    ) -> None:
+        self.mse = th.full((n_members,), float("inf"), device=device)
+        self.state = {name: p.detach().clone() for name, p in parameters}
+        self.improvement_threshold = improvement_threshold
+        self.epochs_since_update = 0
+
+    def update(self, mse: th.Tensor, parameters: list[tuple[str, nn.Parameter]]) -> None:
+        """Keep the weights of the members whose hold-out MSE improved, count the epochs without any."""
+        improved = th.isinf(self.mse) | ((self.mse - mse) / self.mse > self.improvement_threshold)
+        if not improved.any():
+            self.epochs_since_update += 1
+            return
+        self.mse = th.where(improved, mse, self.mse)
+        for name, p in parameters:
+            self.state[name][improved] = p.detach()[improved]
+        self.epochs_since_update = 0
 
 
 class EnsembleDynamicsModel(nn.Module):
@@ -191,11 +189,13 @@ class EnsembleDynamicsModel(nn.Module):
 
         sizes = [self.input_dim, *hidden_sizes]
         self.hidden_layers = nn.ModuleList(
-            EnsembleLinear(n_in, n_out, self.n_members, decay)
+            EnsembleLinear(self.n_members, n_in, n_out, decay, init_std=_mbpo_init_std(n_in))
             for n_in, n_out, decay in zip(sizes[:-1], sizes[1:], weight_decays[:-1], strict=True)
         )
         self.activation = activation_fn()
-        self.output_layer = EnsembleLinear(sizes[-1], 2 * self.target_dim, self.n_members, weight_decays[-1])
+        self.output_layer = EnsembleLinear(
+            self.n_members, sizes[-1], 2 * self.target_dim, weight_decays[-1], init_std=_mbpo_init_std(sizes[-1])
+        )
         # Learned log-variance bounds, initialised as in MBPO.
         self.max_logvar = nn.Parameter(th.full((1, 1, self.target_dim), 0.5))
         self.min_logvar = nn.Parameter(th.full((1, 1, self.target_dim), -10.0))
@@ -210,9 +210,7 @@ class EnsembleDynamicsModel(nn.Module):
         self.optimizer = self._make_optimizer()
 
     def _make_optimizer(self) -> th.optim.Optimizer:
-        # The fused Adam kernel was faster per training step than the default (foreach) one on
-        # the project's 2-core CPU (52-67 ms against 58-73 ms, default net, batch 256, 1 thread,
-        # busy machine); fall back where it is unsupported.
+        # The fused Adam kernel is faster per step on the CPU than the foreach one; fall back where unsupported.
         try:
             return th.optim.Adam(self.parameters(), lr=self.learning_rate, fused=True)
         except (RuntimeError, ValueError, TypeError):
@@ -318,6 +316,64 @@ class EnsembleDynamicsModel(nn.Module):
             threads: on a shared machine it measures the work, not the queueing) and
             ``history`` (per-epoch ``train_loss`` and mean ``holdout_mse`` of all members)
         """
+        self._check_fit_arguments(
+            dataset, max_epochs, batch_size, holdout_ratio, max_holdout, max_epochs_since_update, improvement_threshold
+        )
+        train_x, train_y, holdout_x, holdout_y = self._split_and_standardize(dataset, holdout_ratio, max_holdout)
+        train_size = len(train_x)
+        # Bootstrap resample per member, reshuffled every epoch (MBPO).
+        bootstrap = th.randint(train_size, (self.n_members, train_size)).to(self.device)
+        best = _BestMembers(self._member_parameters(), self.n_members, improvement_threshold, self.device)
+        history: dict[str, list[float]] = {"train_loss": [], "holdout_mse": []}
+        epoch, train_loss = 0, float("nan")
+        start, cpu_start = time.perf_counter(), time.process_time()
+        with tqdm(total=max_epochs, desc="Fitting dynamics", unit="epoch", disable=not progress_bar) as pbar:
+            while max_epochs is None or epoch < max_epochs:
+                bootstrap, train_loss = self._train_epoch(train_x, train_y, bootstrap, batch_size)
+                epoch += 1
+                mse = self._holdout_mse(holdout_x, holdout_y)
+                best.update(mse, self._member_parameters())
+                history["train_loss"].append(train_loss)
+                history["holdout_mse"].append(float(mse.mean()))
+                elite_mse = float(th.sort(best.mse).values[: self.n_elites].mean())
+                pbar.set_postfix(loss=f"{train_loss:.3f}", elite_mse=f"{elite_mse:.4f}", since_update=best.epochs_since_update)
+                pbar.update(1)
+                if logger is not None:
+                    logger.record("dynamics/train_loss", train_loss)
+                    logger.record("dynamics/holdout_mse", float(mse.mean()))
+                    logger.record("dynamics/elite_holdout_mse", elite_mse)
+                    logger.dump(step=epoch)
+                if best.epochs_since_update >= max_epochs_since_update:
+                    break
+        self._keep_best_members(best)
+        elapsed, cpu_elapsed = time.perf_counter() - start, time.process_time() - cpu_start
+        return {
+            "epochs": epoch,
+            "stopped_early": best.epochs_since_update >= max_epochs_since_update,
+            "holdout_mse": best.mse.tolist(),
+            "elite_indices": self.elite_indices.tolist(),
+            "elite_holdout_mse": float(best.mse[self.elite_indices].mean()),
+            "train_loss": train_loss,
+            "train_size": train_size,
+            "holdout_size": len(holdout_x),
+            "time_s": elapsed,
+            "time_per_epoch_s": elapsed / max(epoch, 1),
+            "cpu_time_s": cpu_elapsed,
+            "cpu_time_per_epoch_s": cpu_elapsed / max(epoch, 1),
+            "history": history,
+        }
+
+    def _check_fit_arguments(
+        self,
+        dataset: OfflineDataset,
+        max_epochs: int | None,
+        batch_size: int,
+        holdout_ratio: float,
+        max_holdout: int,
+        max_epochs_since_update: int,
+        improvement_threshold: float,
+    ) -> None:
+        """Refuse a dataset of other dimensions and bad arguments of :meth:`fit`, with a message naming them."""
         if not isinstance(dataset, OfflineDataset):
             raise TypeError(f"fit() needs an OfflineDataset, got {type(dataset).__name__}.")
         if dataset.obs_dim != self.obs_dim or dataset.action_dim != self.action_dim:
@@ -336,12 +392,16 @@ class EnsembleDynamicsModel(nn.Module):
             )
         if improvement_threshold < 0:
             raise ValueError(f"improvement_threshold must be >= 0, got {improvement_threshold}.")
-        n = len(dataset)
-        holdout_size = max(1, min(int(n * holdout_ratio), max_holdout))
-        train_size = n - holdout_size
-        if train_size < 1:
+        n, holdout_size = len(dataset), _holdout_size(len(dataset), holdout_ratio, max_holdout)
+        if n - holdout_size < 1:
             raise ValueError(f"The dataset has {n} transitions: too few to hold out {holdout_size} and train on the rest.")
 
+    def _split_and_standardize(
+        self, dataset: OfflineDataset, holdout_ratio: float, max_holdout: int
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """A random hold-out split of the inputs ``[s, a]`` and targets ``[s' - s, r]``; the input
+        standardisation is fitted on the training part. Returns ``(train_x, train_y, holdout_x, holdout_y)``."""
+        n, holdout_size = len(dataset), _holdout_size(len(dataset), holdout_ratio, max_holdout)
         device = self.device
         inputs = th.as_tensor(np.concatenate([dataset.observations, dataset.actions], axis=1), device=device)
         targets = th.as_tensor(
@@ -351,80 +411,34 @@ class EnsembleDynamicsModel(nn.Module):
         permutation = th.randperm(n).to(device)
         train_x, train_y = inputs[permutation[holdout_size:]], targets[permutation[holdout_size:]]
         holdout_x, holdout_y = inputs[permutation[:holdout_size]], targets[permutation[:holdout_size]]
-
         std, mean = th.std_mean(train_x, dim=0, correction=0)
         self.input_mean.copy_(mean.view(1, 1, -1))
         self.input_std.copy_(std.clamp_min(STD_FLOOR).view(1, 1, -1))
         train_x = self._normalize(train_x.unsqueeze(0)).squeeze(0)
         holdout_x = self._normalize(holdout_x.unsqueeze(0)).squeeze(0)
+        return train_x, train_y, holdout_x, holdout_y
 
-        # Bootstrap resample per member, reshuffled every epoch (MBPO).
-        bootstrap = th.randint(train_size, (self.n_members, train_size)).to(device)
-        best_mse = th.full((self.n_members,), float("inf"), device=device)
-        best_state = {name: p.detach().clone() for name, p in self._member_parameters()}
-        history: dict[str, list[float]] = {"train_loss": [], "holdout_mse": []}
-        epochs_since_update, epoch, train_loss = 0, 0, float("nan")
-        start, cpu_start = time.perf_counter(), time.process_time()
-        n_batches = math.ceil(train_size / batch_size)
+    def _train_epoch(
+        self, train_x: th.Tensor, train_y: th.Tensor, bootstrap: th.Tensor, batch_size: int
+    ) -> tuple[th.Tensor, float]:
+        """One pass over each member's reshuffled bootstrap resample: ``(the reshuffled resample, mean loss)``."""
+        train_size = bootstrap.shape[1]
+        order = th.argsort(th.rand(self.n_members, train_size), dim=1).to(self.device)
+        bootstrap = bootstrap.gather(1, order)
+        losses = []
+        for b in range(math.ceil(train_size / batch_size)):
+            idx = bootstrap[:, b * batch_size : (b + 1) * batch_size]
+            losses.append(self._train_step(train_x[idx], train_y[idx]))
+        return bootstrap, float(th.stack(losses).mean())
 
-        with tqdm(total=max_epochs, desc="Fitting dynamics", unit="epoch", disable=not progress_bar) as pbar:
-            while max_epochs is None or epoch < max_epochs:
-                order = th.argsort(th.rand(self.n_members, train_size), dim=1).to(device)
-                bootstrap = bootstrap.gather(1, order)
-                losses = []
-                for b in range(n_batches):
-                    idx = bootstrap[:, b * batch_size : (b + 1) * batch_size]
-                    loss = self._train_step(train_x[idx], train_y[idx])
-                    losses.append(loss)
-                train_loss = float(th.stack(losses).mean())
-                epoch += 1
-
-                mse = self._holdout_mse(holdout_x, holdout_y)
-                improved = th.isinf(best_mse) | ((best_mse - mse) / best_mse > improvement_threshold)
-                if improved.any():
-                    best_mse = th.where(improved, mse, best_mse)
-                    for name, p in self._member_parameters():
-                        best_state[name][improved] = p.detach()[improved]
-                    epochs_since_update = 0
-                else:
-                    epochs_since_update += 1
-
-                history["train_loss"].append(train_loss)
-                history["holdout_mse"].append(float(mse.mean()))
-                elite_mse = float(th.sort(best_mse).values[: self.n_elites].mean())
-                pbar.set_postfix(loss=f"{train_loss:.3f}", elite_mse=f"{elite_mse:.4f}", since_update=epochs_since_update)
-                pbar.update(1)
-                if logger is not None:
-                    logger.record("dynamics/train_loss", train_loss)
-                    logger.record("dynamics/holdout_mse", float(mse.mean()))
-                    logger.record("dynamics/elite_holdout_mse", elite_mse)
-                    logger.dump(step=epoch)
-                if epochs_since_update >= max_epochs_since_update:
-                    break
-
-        # Restore each member's best weights and choose the elites.
+    def _keep_best_members(self, best: _BestMembers) -> None:
+        """Restore each member's best weights, store the hold-out errors and choose the elites."""
         with th.no_grad():
             for name, p in self._member_parameters():
-                p.copy_(best_state[name])
-        self.holdout_mse.copy_(best_mse)
-        self.elite_indices.copy_(th.argsort(best_mse)[: self.n_elites])
+                p.copy_(best.state[name])
+        self.holdout_mse.copy_(best.mse)
+        self.elite_indices.copy_(th.argsort(best.mse)[: self.n_elites])
         self.fitted.fill_(True)
-        elapsed, cpu_elapsed = time.perf_counter() - start, time.process_time() - cpu_start
-        return {
-            "epochs": epoch,
-            "stopped_early": epochs_since_update >= max_epochs_since_update,
-            "holdout_mse": best_mse.tolist(),
-            "elite_indices": self.elite_indices.tolist(),
-            "elite_holdout_mse": float(best_mse[self.elite_indices].mean()),
-            "train_loss": train_loss,
-            "train_size": train_size,
-            "holdout_size": holdout_size,
-            "time_s": elapsed,
-            "time_per_epoch_s": elapsed / max(epoch, 1),
-            "cpu_time_s": cpu_elapsed,
-            "cpu_time_per_epoch_s": cpu_elapsed / max(epoch, 1),
-            "history": history,
-        }
 
     def _member_parameters(self) -> list[tuple[str, nn.Parameter]]:
         """Parameters with a leading member dimension (the shared log-variance bounds excluded)."""
