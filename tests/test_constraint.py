@@ -1,4 +1,4 @@
-"""Exactness of the dataset constraint against brute force (DESIGN.md §3, §4)."""
+"""Exactness of the dataset constraint against brute force, and the costs it owns (docs/design.md)."""
 
 from __future__ import annotations
 
@@ -209,3 +209,24 @@ def test_default_d_max_exceeds_epsilon_and_a_vacuous_clip_is_refused() -> None:
     assert np.all(far > 0)  # a large epsilon no longer makes h > 0 impossible
     with pytest.raises(ValueError, match="must exceed epsilon"):
         DatasetConstraint(data, epsilon=3.0, d_max=2.0)
+
+
+def test_the_constraint_owns_the_cost_form_and_a_second_tolerance() -> None:
+    """cost_from_distance(d) uses the constraint's epsilon, d_max and cost kind; epsilon2 widens the clip."""
+    data = trajectory_dataset(n=500, duplicates=10)
+    d = th.tensor([0.0, 0.15, 0.3, 50.0])
+    binary = DatasetConstraint(data, epsilon=0.2, cost_kind="binary")
+    th.testing.assert_close(binary.cost_from_distance(d), th.tensor([0.0, 0.0, 1.0, 1.0]))
+    np.testing.assert_array_equal(binary.cost(data.observations[:5], data.actions[:5]), 0.0)  # pairs: d = 0
+    two = DatasetConstraint(data, epsilon=0.2, epsilon2_scale=3.0)
+    assert two.epsilons == (0.2, pytest.approx(0.6)) and two.epsilon2 == pytest.approx(0.6)
+    assert two.d_max == pytest.approx(0.6 + 2.0 * np.sqrt(2))  # relative to the wide tolerance
+    th.testing.assert_close(two.cost_from_distance(d, two.epsilon2), th.clamp(d, max=two.d_max) - two.epsilon2)
+    assert DatasetConstraint(data, epsilon=0.2, epsilon2=0.5, epsilon2_scale=3.0).epsilon2 == 0.5  # explicit wins
+    assert DatasetConstraint(data, epsilon=0.2).epsilons == (0.2,)
+    with pytest.raises(ValueError, match="epsilon1 must be < epsilon2"):
+        DatasetConstraint(data, epsilon=0.2, epsilon2=0.1)
+    with pytest.raises(ValueError, match="must exceed epsilon2"):
+        DatasetConstraint(data, epsilon=0.2, epsilon2=0.5, d_max=0.4)
+    with pytest.raises(ValueError, match="cost_kind must be 'value' or 'binary'"):
+        DatasetConstraint(data, epsilon=0.2, cost_kind="hinge")  # type: ignore[arg-type]

@@ -1,11 +1,13 @@
-"""The dataset constraint: keys, exact nearest-neighbour distance and the violation cost h (DESIGN.md §3, §4).
+"""The dataset constraint: keys, exact nearest-neighbour distance and the violation cost h (docs/design.md).
 
 Key of a pair: ``k(s, a) = [beta * s_hat, a]`` with ``s_hat`` the state normalised by the dataset
 mean and std (std floored at 1e-3) and ``a`` the action in SB3's ``[-1, 1]`` box. The
 point-to-set distance ``d(s, a) = min_i ||k(s, a) - k_i||_2`` over the dataset keys is computed
 **exactly** with a KD-tree (pykdtree), or for keys of many dimensions with a certified full scan by
 matrix products (:mod:`sb3_dcrl.common.search`). The cost is ``h = min(d, d_max) - epsilon`` (value form)
-or ``h = 1[d > epsilon]`` (binary form): ``h > 0`` is a violation (out of distribution).
+or ``h = 1[d > epsilon]`` (binary form): ``h > 0`` is a violation (out of distribution). The constraint
+owns ``epsilon`` (and DCRL-DFI's wider ``epsilon2``), ``d_max`` and the cost form:
+:meth:`DatasetConstraint.cost_from_distance` turns distances into costs.
 
 The training step queries pairs whose state is a dataset state ``s_i`` (the batch states and,
 inside an episode, the next states). Once, at construction, each dataset state gets the list of its
@@ -21,7 +23,7 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch as th
@@ -33,14 +35,14 @@ from sb3_dcrl.datasets.offline import OfflineDataset
 
 CostKind = Literal["value", "binary"]
 
-#: Floor of the state standard deviation used for normalisation (DESIGN.md §3).
+#: Floor of the state standard deviation used for normalisation.
 STD_FLOOR = 1e-3
 #: ``candidate_neighbours=None`` builds lists of this length ...
 AUTO_CANDIDATES = 32
 #: ... for states of at most this many dimensions (HalfCheetah and Walker2d have 17; Go1 47, Ant 105)
 AUTO_CANDIDATE_MAX_STATE_DIM = 17
 #: ... and, with the brute-force search, for datasets of at most this many pairs whatever their state
-#: dimension (the K-NN build is then a full scan, ``N^2`` work: 4.1 s for 19,669 Go1 states)
+#: dimension (the K-NN build is then a full scan, ``N^2`` work)
 AUTO_CANDIDATE_MAX_BRUTE_BUILD = 100_000
 #: ``search="auto"`` scans all keys (:class:`~sb3_dcrl.common.search.BruteForceIndex`) for keys of more
 #: than this many dimensions, and uses the KD-tree below (see docs/constraint.md for the measurement)
@@ -54,8 +56,8 @@ def set_kdtree_threads(n_threads: int) -> bool:
 
     pykdtree parallelises each query over its points with OpenMP. For the small batches of a
     training step the parallel region costs more than it saves, and on a busy machine OpenMP's
-    spin-waiting threads make a 64-point query up to 100x slower (measured here: 19.7 ms with 2
-    threads against 0.17 ms with 1). Only pykdtree's runtime is changed: torch keeps its threads.
+    spin-waiting threads make small queries far slower (docs/constraint.md). Only pykdtree's
+    runtime is changed: torch keeps its threads.
 
     :return: whether pykdtree's OpenMP runtime was found (``False`` for a build without OpenMP)
     """
@@ -101,19 +103,17 @@ class DatasetConstraint:
     :param epsilon: tolerance of the cost; ``None`` calibrates it as the ``epsilon_percentile``-th
         percentile of the leave-one-out nearest-neighbour distances of dataset keys
     :param epsilon_percentile: percentile used by the calibration (default 90)
-    :param d_max: distances are clipped at ``d_max`` in the value form of the cost (must exceed epsilon);
-        ``None`` uses ``epsilon + 2 * sqrt(action_dim)``: no pair at a dataset state is farther than the
-        diameter of the action box ``2 * sqrt(action_dim)``, so the clip only bounds costs off the data,
-        and the violation ``h`` can reach that diameter whatever the scale of epsilon
-    :param candidate_neighbours: ``K``, the number of nearest dataset states (by state) kept per
-        dataset state as candidates of its queries; they certify most queries near the data as exact
-        without a KD-tree search (``K * 4`` bytes per dataset pair, built once at construction by one
-        K-NN query per dataset state). 0 falls back to the trajectory window ``neighbour_window``, which
-        certifies nothing. ``None`` (default): 32 for states of at most
-        :data:`AUTO_CANDIDATE_MAX_STATE_DIM` dimensions, or with the brute-force search for datasets of
-        at most :data:`AUTO_CANDIDATE_MAX_BRUTE_BUILD` pairs, else 0 — the KD-tree's K-NN build degrades
-        in high dimension (measured: 22 s for Hopper's 860k 11-dim states, but 225 s for just 2000 of
-        Go1's 47-dim states), a full scan costs ``N^2`` (4.1 s for 19,669 Go1 states)
+    :param d_max: distances are clipped at ``d_max`` in the value form of the cost (must exceed every
+        tolerance); ``None`` uses ``epsilon + 2 * sqrt(action_dim)`` (the widest tolerance's): no pair at a
+        dataset state is farther than the action box's diameter, so the clip only bounds costs off the data
+    :param cost_kind: ``"value"`` (``h = min(d, d_max) - epsilon``) or ``"binary"`` (``h = 1[d > epsilon]``)
+    :param epsilon2: a second, wider tolerance (DCRL-DFI's ``epsilon2 > epsilon``); ``None``: ``epsilon2_scale * epsilon``
+    :param epsilon2_scale: ``epsilon2 / epsilon`` when ``epsilon2`` is ``None``; both ``None``: one tolerance only
+    :param candidate_neighbours: ``K``, the nearest dataset states (by state) kept per dataset state as
+        candidates of its queries, which certify most near-data queries exact without a KD-tree search (0:
+        the trajectory window ``neighbour_window``, which certifies nothing). ``None``: 32 for states of at
+        most :data:`AUTO_CANDIDATE_MAX_STATE_DIM` dimensions, or with the brute-force search for datasets of
+        at most :data:`AUTO_CANDIDATE_MAX_BRUTE_BUILD` pairs, else 0 (build costs: docs/constraint.md)
     :param neighbour_window: with ``candidate_neighbours=0``, dataset pairs ``i - w .. i + w`` are the
         candidates (upper bounds) of a query at dataset state ``i``
     :param calibration_samples: number of dataset keys used for the epsilon calibration
@@ -124,7 +124,7 @@ class DatasetConstraint:
         dimensions, :class:`~sb3_dcrl.common.search.BruteForceIndex`) or ``"auto"`` (``"brute"`` above
         :data:`AUTO_BRUTE_FORCE_MIN_KEY_DIM` key dimensions); both are exact
     :param kdtree_threads: OpenMP threads of pykdtree's queries (a process-wide setting, see
-        :func:`set_kdtree_threads`); 1 by default, measured fastest for training batches; ``None``
+        :func:`set_kdtree_threads`); 1 by default, the fastest for training batches; ``None``
         leaves it as it is
     """
 
@@ -137,6 +137,9 @@ class DatasetConstraint:
         epsilon: float | None = None,
         epsilon_percentile: float = 90.0,
         d_max: float | None = None,
+        cost_kind: CostKind = "value",
+        epsilon2: float | None = None,
+        epsilon2_scale: float | None = None,
         candidate_neighbours: int | None = None,
         neighbour_window: int = 2,
         calibration_samples: int = 5_000,
@@ -155,6 +158,8 @@ class DatasetConstraint:
             raise ValueError(f"epsilon must be finite, got {epsilon}.")
         if neighbour_window < 0:
             raise ValueError(f"neighbour_window must be >= 0, got {neighbour_window}.")
+        if cost_kind not in ("value", "binary"):
+            raise ValueError(f"cost_kind must be 'value' or 'binary', got {cost_kind!r}.")
         if search == "auto":
             search = "brute" if dataset.obs_dim + dataset.action_dim > AUTO_BRUTE_FORCE_MIN_KEY_DIM else "kdtree"
         if candidate_neighbours is None:
@@ -194,13 +199,25 @@ class DatasetConstraint:
             KDTree(self.dataset_keys, leafsize=leafsize) if search == "kdtree" else BruteForceIndex(self.dataset_keys)
         )
         self.epsilon_percentile = float(epsilon_percentile)
+        #: the cost form of :meth:`cost_from_distance`
+        self.cost_kind: CostKind = cost_kind
         self.epsilon = float(epsilon) if epsilon is not None else self.calibrate_epsilon(calibration_samples, seed)
-        self.d_max = self.epsilon + float(2.0 * np.sqrt(self.action_dim)) if d_max is None else float(d_max)
+        #: the wider tolerance, or ``None``
+        self.epsilon2 = float(epsilon2) if epsilon2 is not None else None
+        if epsilon2 is None and epsilon2_scale is not None:
+            self.epsilon2 = epsilon2_scale * self.epsilon
+        if self.epsilon2 is not None and not self.epsilon < self.epsilon2:
+            raise ValueError(f"epsilon1 must be < epsilon2, got {self.epsilon:.4g} and {self.epsilon2:.4g}.")
+        #: the tolerances, narrowest first: ``(epsilon,)`` or ``(epsilon, epsilon2)``
+        self.epsilons: tuple[float, ...] = (self.epsilon,) if self.epsilon2 is None else (self.epsilon, self.epsilon2)
+        self.d_max = self.epsilons[-1] + float(2.0 * np.sqrt(self.action_dim)) if d_max is None else float(d_max)
         if not self.d_max > self.epsilon:
             raise ValueError(
                 f"d_max ({self.d_max:.4g}) must exceed epsilon ({self.epsilon:.4g}): otherwise h = min(d, d_max) - epsilon "
                 "is never positive and the constraint never fires. Raise d_max, lower epsilon or beta."
             )
+        if not self.d_max > self.epsilons[-1]:
+            raise ValueError(f"d_max ({self.d_max:.4g}) must exceed epsilon2 ({self.epsilons[-1]:.4g}).")
 
         # Candidate pairs for queries at (or near) dataset states.
         self.neighbour_window = int(neighbour_window)
@@ -311,17 +328,24 @@ class DatasetConstraint:
         high = self.action_space.high.reshape(-1).astype(np.float32)
         return (low + 0.5 * (scaled_actions + 1.0) * (high - low)).astype(np.float32)
 
-    def cost(self, obs: np.ndarray, actions: np.ndarray, epsilon: float | None = None, kind: CostKind = "value") -> np.ndarray:
+    def cost(
+        self, obs: np.ndarray, actions: np.ndarray, epsilon: float | None = None, kind: CostKind | None = None
+    ) -> np.ndarray:
         """Violation cost ``h`` of each pair: ``h > 0`` out of distribution, ``h <= 0`` in distribution.
 
         :param epsilon: tolerance (defaults to :attr:`epsilon`)
         :param kind: ``"value"``: ``min(d, d_max) - epsilon``; ``"binary"``: ``1[d > epsilon]``
+            (defaults to :attr:`cost_kind`)
         """
         return self.cost_from_distance(self.distance(obs, actions), epsilon, kind)
 
-    def cost_from_distance(self, distance: np.ndarray | th.Tensor, epsilon: float | None = None, kind: CostKind = "value"):
-        """The cost ``h`` for given distances (numpy or torch, same type out)."""
+    def cost_from_distance(
+        self, distance: np.ndarray | th.Tensor, epsilon: float | None = None, kind: CostKind | None = None
+    ) -> Any:
+        """The cost ``h`` of distances (numpy or torch, same type out), with the constraint's own
+        :attr:`epsilon`, :attr:`d_max` and :attr:`cost_kind` unless given."""
         eps = self.epsilon if epsilon is None else float(epsilon)
+        kind = self.cost_kind if kind is None else kind
         if kind == "value":
             if isinstance(distance, th.Tensor):
                 return th.clamp(distance, max=self.d_max) - eps
