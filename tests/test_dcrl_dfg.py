@@ -170,14 +170,14 @@ def test_dff_next_action_is_the_deterministic_target_policy_unless_asked(
     """The Q target uses TD3's smoothed action; the DFF's a' is pi_target(s') unless dff_target_noise."""
     model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_target_noise=dff_target_noise, seed=0)
     obs = th.as_tensor(pendulum_data.observations[:64])
-    _, q_next, dff_next = model._policy_and_target_actions(obs, obs)
+    actions = model._step_actions(obs, obs)
     with th.no_grad():
         deterministic = model.actor_target(obs)
-    assert not th.allclose(q_next, deterministic)  # smoothing noise, std 0.2
+    assert not th.allclose(actions.next, deterministic)  # smoothing noise, std 0.2
     if dff_target_noise:
-        assert dff_next is q_next
+        assert actions.dff_next is actions.next
     else:
-        th.testing.assert_close(dff_next, deterministic)
+        th.testing.assert_close(actions.dff_next, deterministic)
     model.learn(20)  # both paths train
 
 
@@ -185,25 +185,52 @@ def test_target_members_in_one_pass_equal_separate_passes(pendulum_data, pendulu
     """The fused target pass gives the Q members the TD3 action and the DFF members pi_target(s')."""
     model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
     obs = th.as_tensor(pendulum_data.observations[:64])
-    _, q_next, dff_next = model._policy_and_target_actions(obs, obs)
-    fused = model._target_values(obs, q_next, dff_next)
-    n_q = model.critic.n_critics
+    actions = model._step_actions(obs, obs)
+    fused = model._target_values(obs, actions.next, actions.dff_next)
     with th.no_grad():
-        q_alone = model.critic_target.all_values(obs, q_next, slice(0, n_q))
-        f_alone = model.critic_target.all_values(obs, dff_next, slice(n_q, None))
-    th.testing.assert_close(fused[:, :n_q], q_alone)
-    th.testing.assert_close(fused[:, n_q:], f_alone)
+        q_alone = model.critic_target.q(obs, actions.next)
+        f_alone = model.critic_target.dff(obs, actions.dff_next)
+    th.testing.assert_close(fused.q, q_alone)
+    th.testing.assert_close(fused.dff, f_alone)
     # Per-member actions must match the member selection.
     with pytest.raises(ValueError, match="per-member input"):
-        model.critic.all_values(obs, th.stack([q_next, q_next]), slice(None))
+        model.critic.all_values(obs, th.stack([actions.next, actions.next]), slice(None))
+
+
+def test_the_critic_ensemble_names_its_members(pendulum_data, pendulum_env) -> None:
+    """values/q/dff/q1_and_dff are column ranges of one fused ensemble; dff(level) picks a twin pair."""
+    from sb3_dcrl.common.policies import dff_level
+
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, policy_kwargs={"n_feasibility": 4})
+    obs = th.as_tensor(pendulum_data.observations[:16])
+    actions = th.as_tensor(model.policy.scale_action(pendulum_data.actions[:16]))
+    critic = model.critic
+    with th.no_grad():
+        every = critic.all_values(obs, actions)
+        values = critic.values(obs, actions)
+        q1, dff = critic.q1_and_dff(obs, actions)
+        th.testing.assert_close(values.q, every[:, :2])
+        th.testing.assert_close(critic.q(obs, actions), every[:, :2])
+        th.testing.assert_close(values.dff, every[:, 2:])
+        th.testing.assert_close(q1, every[:, 0])
+        th.testing.assert_close(dff, every[:, 2:])
+        th.testing.assert_close(critic.dff(obs, actions, level=2), every[:, 4:6])
+    th.testing.assert_close(dff_level(values.dff, 1), every[:, 2:4])
+    with pytest.raises(ValueError, match=r"level must be in 1\.\.2"):
+        dff_level(values.dff, 3)
+    # DCRL_DFG has one tolerance: its feasibility takes the max over all its DFFs.
+    np.testing.assert_allclose(
+        model.feasibility(pendulum_data.observations[:16], pendulum_data.actions[:16]), every[:, 2:].max(1).values.numpy()
+    )
+    with pytest.raises(ValueError, match="level must be 1"):
+        model.feasibility(pendulum_data.observations[:2], pendulum_data.actions[:2], level=2)
 
 
 def test_actor_step_leaves_the_critic_gradients_alone(pendulum_data, pendulum_env) -> None:
-    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, nn_action_weight=1.0, **SMALL)
     model.learn(4)
     model.critic.optimizer.zero_grad()
-    batch = model.replay_buffer.sample(32)
-    model._actor_step(batch, model.constraint, th.zeros(32, dtype=th.long))
+    model._actor_step(model.batch_distances.next_batch(32))
     assert all(p.grad is None for p in model.critic.parameters())
     assert all(p.grad is not None for p in model.actor.parameters() if p.requires_grad)
 
@@ -226,26 +253,29 @@ def test_fused_adam_is_a_default_that_is_not_saved(tmp_path, pendulum_data, pend
 @pytest.mark.parametrize("cost_kind", ["value", "binary"])
 def test_dominated_next_queries_change_no_target(pendulum_data, pendulum_env, cost_kind: str) -> None:
     """Leaving out the next-state searches whose cost cannot change the DFF target gives the same targets."""
+    from sb3_dcrl.common.distances import BatchDistances
+    from sb3_dcrl.common.feasibility import reachability_target
+
     # Trajectory-window candidates: no query is certified, so every dominated one is a search left out.
     kwargs = {"cost_kind": cost_kind, "candidate_neighbours": 0, "prefetch": False, "seed": 0, **SMALL}
     model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **kwargs)
     model.learn(300)  # the target DFFs move away from their initial values
-    batch = model.replay_buffer.sample(256)
-    prepared = {}
+    draw = model._draw(256, True)
+    batches, timings = {}, {}
     for skip in (True, False):
-        model.skip_dominated_next_queries = skip
-        model.reset_nn_timing()
-        th.manual_seed(1)  # the same target smoothing noise
-        prepared[skip] = model._prepare(batch)
-        if skip:
-            skipped, queries = model.nn_timing["next_skipped"], model.nn_timing["next_queries"]
-    assert 0 < skipped < queries
-    assert model.nn_timing["next_skipped"] == 0
-    d_skip, d_full = prepared[True].distances[2], prepared[False].distances[2]
+        distances = BatchDistances(model.constraint, lambda n, targets: draw, model.device, skip)
+        batches[skip], timings[skip] = distances.next_batch(256), distances.timing
+    assert 0 < timings[True]["next_skipped"] < timings[True]["next_queries"]
+    assert timings[False]["next_skipped"] == 0
+    d_skip, d_full = batches[True].next_distances, batches[False].next_distances
     assert th.all(d_skip >= d_full)  # the dominated ones keep their upper bound
-    for a, b in zip(model._td_targets(prepared[True], d_skip), model._td_targets(prepared[False], d_full)):
-        th.testing.assert_close(a, b, rtol=0.0, atol=0.0)
-    th.testing.assert_close(prepared[True].distances[0], prepared[False].distances[0], rtol=0.0, atol=0.0)
+    h = model.constraint.cost_from_distance
+    targets = [
+        reachability_target(h(b.distances), h(b.next_distances), b.target_values.dff, b.dones, model.dff_gamma)
+        for b in (batches[True], batches[False])
+    ]
+    th.testing.assert_close(targets[0], targets[1], rtol=0.0, atol=0.0)
+    th.testing.assert_close(batches[True].policy_distances, batches[False].policy_distances, rtol=0.0, atol=0.0)
 
 
 def test_skipping_dominated_queries_trains_identically_inline(pendulum_data, pendulum_env) -> None:

@@ -112,9 +112,30 @@ def test_a_fitted_dynamics_model_is_reused(tmp_path, fitted_dfi, pendulum_data, 
         ({"rollout_horizon": 6}, "rollout_horizon"),
         ({"real_ratio": 1.5}, "real_ratio"),
         ({"real_ratio": -0.1}, "real_ratio"),
-        ({"nn_action_weight": 1.0}, "nn_action_weight"),
     ],
 )
 def test_bad_arguments_are_refused(pendulum_data, pendulum_env, kwargs, message) -> None:
     with pytest.raises(ValueError, match=message):
         DCRL_DFI("MlpPolicy", pendulum_env, dataset=pendulum_data, **kwargs)
+
+
+@pytest.mark.parametrize("name", ["nn_action_weight", "skip_dominated_next_queries"])
+def test_dcrl_dfg_options_are_not_dcrl_dfi_arguments(pendulum_data, pendulum_env, name: str) -> None:
+    """DCRL_DFI is DCRL_DFG's sibling: the PRDC term and the next-state shortcut are not its arguments."""
+    with pytest.raises(TypeError, match=name):
+        DCRL_DFI("MlpPolicy", pendulum_env, dataset=pendulum_data, **{name: 1.0})
+
+
+def test_the_constraint_owns_both_tolerances_and_the_clip(fitted_dfi) -> None:
+    """epsilon2 = 2 * epsilon1 by default, and the default clip d_max is relative to the wide tolerance."""
+    constraint = fitted_dfi.constraint
+    assert constraint.epsilons == (fitted_dfi.epsilon1_, fitted_dfi.epsilon2_)
+    assert fitted_dfi.epsilon2_ == 2.0 * fitted_dfi.epsilon1_
+    assert constraint.d_max == pytest.approx(fitted_dfi.epsilon2_ + 2.0 * np.sqrt(constraint.action_dim))
+    with pytest.raises(ValueError, match="level must be 1 \\(epsilon1\\) or 2"):
+        fitted_dfi.feasibility(fitted_dfi.dataset.observations[:3], fitted_dfi.dataset.actions[:3], level=3)
+
+
+def test_an_explicit_clip_must_exceed_epsilon2(pendulum_data, pendulum_env) -> None:
+    with pytest.raises(ValueError, match="must exceed epsilon2"):
+        DCRL_DFI("MlpPolicy", pendulum_env, dataset=pendulum_data, epsilon=0.1, epsilon2=0.5, d_max=0.3, **FAST)

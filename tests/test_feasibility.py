@@ -1,4 +1,4 @@
-"""The DFF reachability target and loss follow DESIGN.md §3 (h > 0 is a violation)."""
+"""The DFF reachability target and loss follow docs/design.md (h > 0 is a violation)."""
 
 from __future__ import annotations
 

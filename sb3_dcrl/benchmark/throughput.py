@@ -83,6 +83,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> None:
     from sb3_dcrl import DCRL_DFG
+    from sb3_dcrl.common.actor_critic import DFFActorCritic
 
     rss_start = rss_mib()
     data = load_dataset(args.dataset)
@@ -93,7 +94,8 @@ def main(args: argparse.Namespace) -> None:
 
     setup_start = time.perf_counter()
     kwargs = {"batch_size": 256, "policy_kwargs": {"net_arch": [256, 256]}, "seed": 0, **args.model_kwargs}
-    variants = {"prefetch": DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **kwargs)}  # type: ignore[arg-type]
+    variants: dict[str, DFFActorCritic] = {}
+    variants["prefetch"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **kwargs)  # type: ignore[arg-type]
     setup_seconds = time.perf_counter() - setup_start
     rss_dcrl = rss_mib()
     if args.no_prefetch:

@@ -6,16 +6,15 @@ The policy is SB3's ``TD3Policy`` (actor, actor target, critic, critic target, `
 - the features extractor normalises observations with the dataset mean and std, held as buffers,
   so a saved model predicts without its dataset;
 - the critic is one batched ensemble holding the Q-networks *and* the Dataset Feasibility
-  Functions F_j. They all see the same ``(s, a)``; running them as one ``baddbmm`` ensemble is
-  faster on the CPU than separate MLPs (DESIGN.md §4). Its ``forward`` still returns the tuple of
-  Q-values SB3's ``ContinuousCritic`` returns, and ``q1_forward`` is kept.
+  Functions F_j. They all see the same ``(s, a)`` and run as one ``baddbmm`` ensemble (docs/design.md).
+  :meth:`DCRLCritic.q` and :meth:`DCRLCritic.dff` name its members; ``forward`` still returns the
+  tuple of Q-values SB3's ``ContinuousCritic`` returns, and ``q1_forward`` is kept.
 """
 
 from __future__ import annotations
 
 import itertools
-import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -25,6 +24,11 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
+
+from sb3_dcrl.common.ensemble import EnsembleLinear
+
+#: DFF networks per tolerance level: twins, whose max is the pessimistic value (as TD3's min over Q)
+DFF_TWINS = 2
 
 
 class NormalizedFlattenExtractor(BaseFeaturesExtractor):
@@ -47,23 +51,6 @@ class NormalizedFlattenExtractor(BaseFeaturesExtractor):
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
         return (th.flatten(observations, start_dim=1) - self.obs_mean) / self.obs_std
-
-
-class EnsembleLinear(nn.Module):
-    """``n_members`` independent linear layers applied as one batched matrix product.
-
-    Weights are ``(n_members, in, out)``; initialised like ``nn.Linear`` (uniform in ``±1/sqrt(in)``).
-    """
-
-    def __init__(self, n_members: int, in_features: int, out_features: int) -> None:
-        super().__init__()
-        bound = 1.0 / math.sqrt(in_features)
-        self.weight = nn.Parameter(th.empty(n_members, in_features, out_features).uniform_(-bound, bound))
-        self.bias = nn.Parameter(th.empty(n_members, 1, out_features).uniform_(-bound, bound))
-
-    def forward(self, x: th.Tensor, members: slice = slice(None)) -> th.Tensor:
-        """``x``: ``(n, B, in)`` -> ``(n, B, out)`` for the ``n`` members selected by ``members``."""
-        return th.baddbmm(self.bias[members], x, self.weight[members])
 
 
 class EnsembleMLP(nn.Module):
@@ -107,7 +94,8 @@ class DCRLCritic(BaseModel):
     """Q-networks and Dataset Feasibility Functions as one fused ensemble.
 
     Columns of :meth:`all_values`: the ``n_critics`` Q-values first, then the ``n_feasibility``
-    DFF values ``F_j(s, a)`` (``F > 0``: a violation is expected from ``(s, a)`` on).
+    DFF values ``F_j(s, a)`` (``F > 0``: a violation is expected from ``(s, a)`` on), grouped by
+    tolerance level in twins (:func:`dff_level`). :meth:`values`, :meth:`q` and :meth:`dff` name them.
 
     :param observation_space: observation space
     :param action_space: action space
@@ -158,18 +146,60 @@ class DCRLCritic(BaseModel):
             return self.ensemble(th.cat([features, actions], dim=2), members)
         return self.ensemble(th.cat([features, actions], dim=1), members)
 
+    def values(self, obs: th.Tensor, actions: th.Tensor, dff_actions: th.Tensor | None = None) -> EnsembleValues:
+        """Every member in one batched pass: the Q-networks at ``(obs, actions)``, the DFFs at
+        ``(obs, dff_actions)`` (``None`` or the same tensor: at ``actions`` too)."""
+        if dff_actions is None or dff_actions is actions:
+            values = self.all_values(obs, actions)
+        else:
+            per_member = [actions] * self.n_critics + [dff_actions] * self.n_feasibility
+            values = self.all_values(obs, th.stack(per_member))
+        return EnsembleValues(values[:, : self.n_critics], values[:, self.n_critics :])
+
+    def q(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """The Q-values: ``(B, n_critics)``."""
+        return self.all_values(obs, actions, slice(0, self.n_critics))
+
+    def dff(self, obs: th.Tensor, actions: th.Tensor, level: int | None = None) -> th.Tensor:
+        """The DFF values ``F_j(s, a)``: all of them, ``(B, n_feasibility)``, or the twins of ``level`` (:func:`dff_level`)."""
+        return dff_level(self.all_values(obs, actions, slice(self.n_critics, None)), level)
+
+    def q1_and_dff(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """What an actor loss reads: ``Q1 (B,)`` and the DFF values ``(B, n_feasibility)``; Q2 .. Qn are
+        not run (one pass when Q1 is the only Q-network, as the members are then contiguous)."""
+        if self.n_critics == 1:
+            values = self.all_values(obs, actions)
+            return values[:, 0], values[:, 1:]
+        return self.q1_forward(obs, actions)[:, 0], self.dff(obs, actions)
+
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         """The Q-values, as SB3's ``ContinuousCritic`` returns them: a tuple of ``(B, 1)`` tensors."""
         values = self.all_values(obs, actions)
         return tuple(values[:, i : i + 1] for i in range(self.n_critics))
 
     def q1_forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """Q1 only."""
+        """Q1 only, ``(B, 1)``."""
         return self.all_values(obs, actions, slice(0, 1))
 
-    def feasibility(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """The DFF values ``F_j(s, a)``: ``(B, n_feasibility)``."""
-        return self.all_values(obs, actions, slice(self.n_critics, None))
+
+class EnsembleValues(NamedTuple):
+    """Values of the critic ensemble's members at a batch of pairs, by role."""
+
+    #: the Q-values, ``(B, n_critics)``
+    q: th.Tensor
+    #: the DFF values ``F_j``, ``(B, n_feasibility)``
+    dff: th.Tensor
+
+
+def dff_level(dff: th.Tensor, level: int | None) -> th.Tensor:
+    """The twin DFFs of tolerance ``level`` among DFF values ``(B, n_feasibility)``: columns
+    ``2 (level - 1) .. 2 level`` (DCRL_DFI: level 1 is epsilon1, level 2 epsilon2); ``None``: all of them."""
+    if level is None:
+        return dff
+    n_levels = dff.shape[1] // DFF_TWINS
+    if level not in range(1, n_levels + 1):
+        raise ValueError(f"level must be in 1..{n_levels} (one per tolerance), got {level!r}.")
+    return dff[:, DFF_TWINS * (level - 1) : DFF_TWINS * level]
 
 
 class DCRLPolicy(TD3Policy):
@@ -203,8 +233,7 @@ class DCRLPolicy(TD3Policy):
         # What the user passed is what is saved; the fused Adam default is decided here, per torch build.
         self._user_optimizer_kwargs = optimizer_kwargs
         if optimizer_kwargs is None and optimizer_class in (th.optim.Adam, th.optim.AdamW) and _fused_adam_on_cpu():
-            # One kernel for all parameters: 4x faster than the per-tensor loop on the critic ensemble
-            # (1.19 -> 0.30 ms a step on the 2-core machine, batch 256, 256x256 members).
+            # One kernel for all parameters: much faster than the per-tensor loop on the critic ensemble.
             optimizer_kwargs = {"fused": True}
         super().__init__(
             observation_space,

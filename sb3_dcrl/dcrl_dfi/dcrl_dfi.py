@@ -1,4 +1,4 @@
-"""DCRL-DFI: Dataset Feasibility Indication (DESIGN.md §3).
+"""DCRL-DFI: Dataset Feasibility Indication (docs/design.md, docs/dcrl_dfi.md).
 
 Two tolerances ``epsilon1 < epsilon2`` give two DFF pairs ``F(1)`` and ``F(2)``. For a state ``s``
 with ``a = pi(s)``:
@@ -28,15 +28,16 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
-from stable_baselines3.common.utils import polyak_update
 
+from sb3_dcrl.common.actor_critic import DFFActorCritic, include_base_arguments
 from sb3_dcrl.common.buffers import ModelRolloutBuffer
 from sb3_dcrl.common.constraint import DatasetConstraint
+from sb3_dcrl.common.distances import TrainingBatch, concat_batches
 from sb3_dcrl.common.dynamics import EnsembleDynamicsModel
 from sb3_dcrl.common.feasibility import dff_loss, reachability_target
 from sb3_dcrl.common.offline import DatasetSpec
-from sb3_dcrl.common.policies import DCRLPolicy
-from sb3_dcrl.dcrl_dfg.dcrl_dfg import DCRL_DFG
+from sb3_dcrl.common.policies import DCRLPolicy, dff_level
+from sb3_dcrl.common.rollouts import branch_rollouts, model_batch
 from sb3_dcrl.dcrl_dfi.policies import MlpPolicy
 
 SelfDCRL_DFI = TypeVar("SelfDCRL_DFI", bound="DCRL_DFI")
@@ -54,12 +55,16 @@ def classify_regions(f1: th.Tensor, f2: th.Tensor) -> th.Tensor:
     return regions
 
 
-class DCRL_DFI(DCRL_DFG):
-    """Dataset Feasibility Indication: DCRL_DFG with two tolerances and model rollouts.
+@include_base_arguments
+class DCRL_DFI(DFFActorCritic):
+    """Dataset Feasibility Indication: two tolerances, twin DFFs for each, and model rollouts.
 
-    Takes every argument of :class:`~sb3_dcrl.DCRL_DFG` (``epsilon`` and ``epsilon_percentile``
-    define ``epsilon1``; the PRDC switch ``nn_action_weight`` is DFG's ablation and is refused), plus:
+    Takes every argument of :class:`~sb3_dcrl.common.actor_critic.DFFActorCritic` (``epsilon`` and
+    ``epsilon_percentile`` define ``epsilon1``), plus:
 
+    :param policy: the policy model (``"MlpPolicy"``)
+    :param env: the environment (spaces and evaluation only; ``learn()`` never steps it)
+    :param dataset: an :class:`~sb3_dcrl.datasets.OfflineDataset`, a path or a registered name
     :param epsilon2: the wide tolerance; ``None`` uses ``epsilon2_scale * epsilon1``
     :param epsilon2_scale: ``epsilon2 / epsilon1`` when ``epsilon2`` is ``None`` (must be > 1)
     :param lambda2: weight of ``F(2)`` in the slightly-OOD and OOD actor losses
@@ -77,11 +82,11 @@ class DCRL_DFI(DCRL_DFG):
         ``rollout_retain * rollout_batch_size * rollout_horizon``)
     :param real_ratio: fraction of real transitions in each batch, in ``[0, 1]``
     :param uncertainty_penalty: MOPO's coefficient: model rewards are ``r - c * max_m ||sigma_m||``
+    :param _init_setup_model: build the networks on creation
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
-    #: DCRL_DFG arguments that DCRL_DFI holds at these values (it refuses others)
-    fixed_arguments: ClassVar[dict[str, Any]] = {"nn_action_weight": 0.0, "skip_dominated_next_queries": False}
+    dff_levels: ClassVar[int] = 2
 
     def __init__(
         self,
@@ -104,11 +109,6 @@ class DCRL_DFI(DCRL_DFG):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
-        # The PRDC ablation's term and the next-state shortcut are DCRL_DFG's alone (DCRL_DFI's two-level
-        # DFF targets search every next-state query).
-        for name, fixed in self.fixed_arguments.items():
-            if kwargs.pop(name, fixed) != fixed:
-                raise ValueError(f"{name} is a DCRL_DFG option; DCRL_DFI does not use it (it stays {fixed!r}).")
         if epsilon2 is not None and kwargs.get("epsilon") is not None and not kwargs["epsilon"] < epsilon2:
             raise ValueError(f"epsilon1 must be < epsilon2, got epsilon={kwargs['epsilon']} and epsilon2={epsilon2}.")
         if epsilon2 is None and not epsilon2_scale > 1.0:
@@ -130,10 +130,10 @@ class DCRL_DFI(DCRL_DFG):
         self.epsilon2_scale = epsilon2_scale
         self.lambda2 = lambda2
         self.dynamics_kwargs = dict(dynamics_kwargs or {})
-        self.dynamics_fit_kwargs = dict(dynamics_fit_kwargs or {})
         self.rollout_freq = rollout_freq
         self.rollout_batch_size = rollout_batch_size
         self.rollout_horizon = rollout_horizon
+        self.dynamics_fit_kwargs = dict(dynamics_fit_kwargs or {})
         self.rollout_noise = rollout_noise
         self.rollout_retain = rollout_retain
         self.real_ratio = real_ratio
@@ -143,17 +143,7 @@ class DCRL_DFI(DCRL_DFG):
         self.dynamics_model: EnsembleDynamicsModel | None = None
         self._dynamics_constructor: dict[str, Any] | None = None
         self._last_rollout_update = -1
-        policy_kwargs = dict(kwargs.pop("policy_kwargs", None) or {})
-        policy_kwargs.setdefault("n_feasibility", 4)
-        super().__init__(
-            policy,
-            env,
-            dataset=dataset,
-            policy_kwargs=policy_kwargs,
-            _init_setup_model=_init_setup_model,
-            **self.fixed_arguments,
-            **kwargs,
-        )
+        super().__init__(policy, env, dataset=dataset, _init_setup_model=_init_setup_model, **kwargs)
 
     # ------------------------------------------------------------------------------------------ setup
     def _setup_model(self) -> None:
@@ -194,18 +184,13 @@ class DCRL_DFI(DCRL_DFG):
             extra_fields={"distance": 1, "origin": 1},
         )
 
+    def _constraint_kwargs(self) -> dict[str, Any]:
+        return {**super()._constraint_kwargs(), "epsilon2": self.epsilon2, "epsilon2_scale": self.epsilon2_scale}
+
     def _on_dataset_attached(self, constraint: DatasetConstraint) -> None:
         super()._on_dataset_attached(constraint)
         #: the tolerances in use; saved with the model
-        self.epsilon1_ = constraint.epsilon
-        self.epsilon2_ = float(self.epsilon2) if self.epsilon2 is not None else self.epsilon2_scale * constraint.epsilon
-        if not self.epsilon1_ < self.epsilon2_:
-            raise ValueError(f"epsilon1 must be < epsilon2, got {self.epsilon1_:.4g} and {self.epsilon2_:.4g}.")
-        if self.d_max is None:
-            # The default clip is relative to the tolerance: make it so for the wide one as well.
-            constraint.d_max = max(constraint.d_max, self.epsilon2_ + 2.0 * float(np.sqrt(constraint.action_dim)))
-        elif not self.d_max > self.epsilon2_:
-            raise ValueError(f"d_max ({self.d_max:.4g}) must exceed epsilon2 ({self.epsilon2_:.4g}).")
+        self.epsilon1_, self.epsilon2_ = constraint.epsilons
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "model_buffer", "_dynamics_arg"]
@@ -215,35 +200,12 @@ class DCRL_DFI(DCRL_DFG):
         return [*state_dicts, "dynamics_model"], tensors
 
     # ------------------------------------------------------------------------------------------ public API
-    def feasibility(self, obs: np.ndarray, actions: np.ndarray, level: int = 1) -> np.ndarray:  # type: ignore[override]
-        """DFF value ``max_j F(level)_j(s, a)`` of each pair: ``<= 0`` inside the ``epsilon_level`` zone."""
-        columns = self._level_columns(level)
-        obs_t = self._obs_tensor(obs)
-        actions_t = self._scaled_action_tensor(actions, len(obs_t))
-        with th.no_grad():
-            values = self.policy.critic.feasibility(obs_t, actions_t)[:, columns]
-        return values.max(dim=1).values.cpu().numpy()
-
-    def state_feasibility(self, obs: np.ndarray, level: int = 1) -> np.ndarray:  # type: ignore[override]
-        """State view ``C(level)(s) = max_j F(level)_j(s, pi(s))``."""
-        columns = self._level_columns(level)
-        obs_t = self._obs_tensor(obs)
-        with th.no_grad():
-            values = self.policy.critic.feasibility(obs_t, self.actor(obs_t))[:, columns]
-        return values.max(dim=1).values.cpu().numpy()
-
     def regions(self, obs: np.ndarray) -> np.ndarray:
         """Region of each state under the current policy: 0 ID, 1 slightly OOD, 2 OOD."""
         obs_t = self._obs_tensor(obs)
         with th.no_grad():
-            f = self.policy.critic.feasibility(obs_t, self.actor(obs_t))
-        return classify_regions(f[:, :2].max(dim=1).values, f[:, 2:].max(dim=1).values).cpu().numpy()
-
-    @staticmethod
-    def _level_columns(level: int) -> slice:
-        if level not in (1, 2):
-            raise ValueError(f"level must be 1 (epsilon1) or 2 (epsilon2), got {level!r}.")
-        return slice(0, 2) if level == 1 else slice(2, 4)
+            f = self.policy.critic.dff(obs_t, self.actor(obs_t))
+        return classify_regions(dff_level(f, 1).max(dim=1).values, dff_level(f, 2).max(dim=1).values).cpu().numpy()
 
     def learn(
         self: SelfDCRL_DFI,
@@ -262,117 +224,70 @@ class DCRL_DFI(DCRL_DFG):
                 print(f"dynamics model fitted: {self.dynamics_stats_}")
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
-    # ------------------------------------------------------------------------------------------ rollouts
-    def _cost(self, distance: th.Tensor, epsilon: float) -> th.Tensor:
-        return self.constraint.cost_from_distance(distance, epsilon, self.cost_kind)
-
-    def _env_actions(self, scaled_actions: th.Tensor) -> th.Tensor:
-        assert isinstance(self.action_space, spaces.Box)
-        low = th.as_tensor(self.action_space.low, device=self.device)
-        high = th.as_tensor(self.action_space.high, device=self.device)
-        return low + 0.5 * (scaled_actions + 1.0) * (high - low)
-
+    # ------------------------------------------------------------------------------------------ training
     def _rollout(self) -> None:
         """One round of model rollouts from dataset states, truncated at the first ``epsilon2`` violation."""
         assert self.replay_buffer is not None and self.model_buffer is not None and self.dynamics_model is not None
-        constraint = self.constraint
-        n_data = len(constraint)
+        assert isinstance(self.action_space, spaces.Box)
         origin = self.replay_buffer.sample_indices(self.rollout_batch_size)
-        obs = self.replay_buffer._tensors["observations"][origin]
-        at_dataset_state = True
-        lengths = th.zeros(self.rollout_batch_size, dtype=th.long, device=self.device)
-        branch = th.arange(self.rollout_batch_size, device=self.device)
-        stopped_by_zone = 0
-        model_error = []
-        for _ in range(self.rollout_horizon):
-            with th.no_grad():
-                actions = self.actor(obs)
-                actions = (actions + self.rollout_noise * th.randn_like(actions)).clamp_(-1.0, 1.0)
-                f2 = self.critic.feasibility(obs, actions)[:, 2:].max(dim=1).values
-            query = constraint.candidate_bounds(origin, actions, obs=None if at_dataset_state else obs)
-            distance = th.as_tensor(constraint.refine(*query)[0], device=self.device)
-            violation = (self._cost(distance, self.epsilon2_) > 0) | (f2 > 0)
-            stopped_by_zone += int(violation.sum())
-            keep = ~violation
-            if not bool(keep.any()):
-                break
-            obs, actions, distance, origin, branch = obs[keep], actions[keep], distance[keep], origin[keep], branch[keep]
-            next_obs, rewards, terminals, info = self.dynamics_model.step(obs, self._env_actions(actions))
-            rewards = rewards - self.uncertainty_penalty * info["penalty"]
-            model_error.append(float(info["disagreement"].mean()))
-            self.model_buffer.add(
-                obs, actions, rewards, next_obs, terminals.float(), distance=distance[:, None], origin=origin[:, None].float()
-            )
-            lengths[branch] += 1
-            alive = ~terminals
-            obs, origin, branch = next_obs[alive], (origin[alive] + 1).clamp_(max=n_data - 1), branch[alive]
-            at_dataset_state = False
-            if len(obs) == 0:
-                break
-        self._record("rollout/mean_length", lengths.float().mean().item())
-        self._record("rollout/stopped_by_zone", stopped_by_zone / self.rollout_batch_size)
-        self._record("rollout/buffer_size", self.model_buffer.size())
-        if model_error:
-            self._record("rollout/model_disagreement", float(np.mean(model_error)))
 
-    # ------------------------------------------------------------------------------------------ training
+        def act(obs: th.Tensor) -> th.Tensor:
+            actions = self.actor(obs)
+            return (actions + self.rollout_noise * th.randn_like(actions)).clamp_(-1.0, 1.0)
+
+        def violates(obs: th.Tensor, actions: th.Tensor, distance: th.Tensor) -> th.Tensor:
+            # The epsilon2 zone is the budget of counterfactual steps: h_eps2 > 0 or F(2) > 0 stops a branch.
+            with th.no_grad():
+                f2 = self.critic.dff(obs, actions, level=2).max(dim=1).values
+            return (self.constraint.cost_from_distance(distance, self.epsilon2_) > 0) | (f2 > 0)
+
+        stats = branch_rollouts(
+            self.dynamics_model,
+            self.model_buffer,
+            self.constraint,
+            origin,
+            self.replay_buffer._tensors["observations"][origin],
+            act,
+            violates,
+            self.rollout_horizon,
+            self.action_space,
+            self.uncertainty_penalty,
+        )
+        for key, value in stats.items():
+            self._record(key, value)
+
     def _train_step(self, batch_size: int) -> None:
-        assert self.model_buffer is not None
+        assert self.model_buffer is not None and self.batch_distances is not None
         if self._last_rollout_update < 0 or self._n_updates - self._last_rollout_update >= self.rollout_freq:
             self._rollout()
             self._last_rollout_update = self._n_updates
+        # Real and model transitions, mixed by real_ratio, with their actions and exact distances.
         n_model = 0 if self.model_buffer.size() == 0 else round(batch_size * (1.0 - self.real_ratio))
-        n_real = batch_size - n_model
-        n_q = self.critic.n_critics
-
-        parts: list[dict[str, th.Tensor]] = []
-        if n_real > 0:
-            prepared, d_policy, _, d_next = self._next_batch(n_real)
-            real = prepared.batch
-            parts.append(
-                {
-                    "obs": real.observations,
-                    "actions": real.actions,
-                    "rewards": real.rewards,
-                    "next_obs": real.next_observations,
-                    "dones": real.dones,
-                    "d_data": th.zeros_like(real.rewards),  # a dataset pair is a dataset key
-                    "d_next": d_next[:, None],
-                    "policy_actions": prepared.policy_actions,
-                    "d_policy": d_policy[:, None],
-                    "next_actions": prepared.next_actions,
-                    "dff_next_actions": prepared.dff_next_actions,
-                }
-            )
+        parts: list[TrainingBatch] = []
+        if batch_size - n_model > 0:
+            parts.append(self.batch_distances.next_batch(batch_size - n_model))
         if n_model > 0:
-            parts.append(self._model_batch(n_model))
-        batch = {key: th.cat([part[key] for part in parts]) for key in parts[0]}
-        obs, actions, rewards, next_obs, dones = (batch[k] for k in ("obs", "actions", "rewards", "next_obs", "dones"))
-        d_data, d_next, d_policy = batch["d_data"], batch["d_next"], batch["d_policy"]
-        policy_actions, next_actions = batch["policy_actions"], batch["next_actions"]
-        # The concatenation makes new tensors: decide from the flag, not by identity.
-        dff_next = next_actions if self.dff_target_noise else batch["dff_next_actions"]
+            parts.append(model_batch(self.model_buffer, self.constraint, n_model, self._step_actions))
+        batch = concat_batches(parts)
+        cost = self.constraint.cost_from_distance
 
         with th.no_grad():
-            target_values = self._target_values(next_obs, next_actions, dff_next)
-            next_f = target_values[:, n_q:]
-            next_q = target_values[:, :n_q].min(dim=1, keepdim=True).values
-            target_q = rewards + (1.0 - dones) * self.gamma * next_q
+            next_values = self._target_values(batch.next_observations, batch.next_actions, batch.dff_next_actions)
+            next_q = next_values.q.min(dim=1, keepdim=True).values
+            target_q = batch.rewards + (1.0 - batch.dones) * self.gamma * next_q
             targets, policy_costs = [], []
-            for level, eps in ((0, self.epsilon1_), (1, self.epsilon2_)):
-                cost, next_cost = self._cost(d_data, eps), self._cost(d_next, eps)
-                cols = slice(2 * level, 2 * level + 2)
-                targets.append(reachability_target(cost, next_cost, next_f[:, cols], dones, self.dff_gamma))
-                policy_costs.append(self._cost(d_policy, eps))
+            for level, eps in enumerate(self.constraint.epsilons, start=1):
+                costs = cost(batch.distances, eps), cost(batch.next_distances, eps)
+                targets.append(reachability_target(*costs, dff_level(next_values.dff, level), batch.dones, self.dff_gamma))
+                policy_costs.append(cost(batch.policy_distances, eps))
 
-        data_values = self.critic.all_values(obs, actions)
-        policy_f = self.critic.all_values(obs, policy_actions, slice(n_q, None))
-        q_values = data_values[:, :n_q]
-        critic_loss = F.mse_loss(q_values, target_q.expand_as(q_values)) * n_q
+        data_values = self.critic.values(batch.observations, batch.actions)
+        policy_f = self.critic.dff(batch.observations, batch.policy_actions)
+        critic_loss = F.mse_loss(data_values.q, target_q.expand_as(data_values.q)) * self.critic.n_critics
         f_losses = [
-            dff_loss(data_values[:, n_q + 2 * lv : n_q + 2 * lv + 2], targets[lv], policy_f[:, 2 * lv : 2 * lv + 2],
-                     policy_costs[lv], self.dff_lower_bound_coef)[0]
-            for lv in (0, 1)
+            dff_loss(dff_level(data_values.dff, level), targets[level - 1], dff_level(policy_f, level),
+                     policy_costs[level - 1], self.dff_lower_bound_coef)[0]
+            for level in (1, 2)
         ]  # fmt: skip
         self.critic.optimizer.zero_grad()
         (critic_loss + f_losses[0] + f_losses[1]).backward()
@@ -381,47 +296,20 @@ class DCRL_DFI(DCRL_DFG):
         self._record("train/critic_loss", critic_loss.item())
         self._record("train/dff1_loss", f_losses[0].item())
         self._record("train/dff2_loss", f_losses[1].item())
-        self._record("train/mean_distance", d_policy.mean().item())
+        self._record("train/mean_distance", batch.policy_distances.mean().item())
         self._record("train/ood_rate", (policy_costs[0] > 0).float().mean().item())
         self._record("train/ood2_rate", (policy_costs[1] > 0).float().mean().item())
         self._record("train/model_fraction", n_model / batch_size)
 
         if self._n_updates % self.policy_delay == 0:
-            self._dfi_actor_step(obs)
-            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-            polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+            self._actor_step(batch.observations)
+            self._update_targets()
 
-    def _model_batch(self, n_model: int) -> dict[str, th.Tensor]:
-        """Model transitions with their exact distances (candidates around each branch's dataset index)."""
-        assert self.model_buffer is not None
-        constraint = self.constraint
-        model, extras = self.model_buffer.sample_with_extras(n_model)
-        origin = extras["origin"][:, 0].long()
-        policy_actions, next_actions, dff_next = self._policy_and_target_actions(model.observations, model.next_observations)
-        d_policy = constraint.refine(*constraint.candidate_bounds(origin, policy_actions, obs=model.observations))[0]
-        next_origin = (origin + 1).clamp_(max=len(constraint) - 1)
-        d_next = constraint.refine(*constraint.candidate_bounds(next_origin, dff_next, obs=model.next_observations))[0]
-        return {
-            "obs": model.observations,
-            "actions": model.actions,
-            "rewards": model.rewards,
-            "next_obs": model.next_observations,
-            "dones": model.dones,
-            "d_data": extras["distance"],
-            "d_next": th.as_tensor(d_next, device=self.device)[:, None],
-            "policy_actions": policy_actions,
-            "d_policy": th.as_tensor(d_policy, device=self.device)[:, None],
-            "next_actions": next_actions,
-            "dff_next_actions": dff_next,
-        }
-
-    def _dfi_actor_step(self, obs: th.Tensor) -> None:
+    def _actor_step(self, obs: th.Tensor) -> None:
         """Region-wise actor loss on the mixed (real + model) batch states."""
-        n_q = self.critic.n_critics
         actions = self.actor(obs)
-        q1 = self.critic.all_values(obs, actions, slice(0, 1))[:, 0]
-        f = self.critic.all_values(obs, actions, slice(n_q, None))
-        f1, f2 = f[:, :2].max(dim=1).values, f[:, 2:].max(dim=1).values
+        q1, f = self.critic.q1_and_dff(obs, actions)
+        f1, f2 = dff_level(f, 1).max(dim=1).values, dff_level(f, 2).max(dim=1).values
         regions = classify_regions(f1.detach(), f2.detach())
         q_term = -(self.alpha / q1.abs().mean().detach().clamp(min=1e-6)) * q1
         per_state = th.where(
@@ -434,8 +322,8 @@ class DCRL_DFI(DCRL_DFG):
         actor_loss.backward(inputs=list(self.actor.parameters()))  # the critic's gradients would be discarded
         self.actor.optimizer.step()
         id_mask = regions == IN_DISTRIBUTION
-        if self.lambda_lr > 0.0 and bool(id_mask.any()):
-            self.lambda_ = float(np.clip(self.lambda_ + self.lambda_lr * f1[id_mask].mean().item(), 0.0, self.lambda_max))
+        if bool(id_mask.any()):
+            self._dual_ascent(f1[id_mask].mean().item())
         self._record("train/actor_loss", actor_loss.item())
         self._record("train/lambda", self.lambda_)
         self._record("train/region_id", id_mask.float().mean().item())

@@ -48,7 +48,9 @@ def constructor_defaults(class_name: str) -> dict[str, Any]:
             for name, p in inspect.signature(klass).parameters.items()
             if isinstance(p.default, (bool, int, float, str)) and not name.startswith("_")
         )
-    defaults.update(getattr(cls, "fixed_arguments", {}))
+    if class_name == "DCRL_DFI":
+        # DCRL_DFG options that DCRL_DFI held fixed while it subclassed DCRL_DFG: stored runs name them.
+        defaults.update(nn_action_weight=0.0, skip_dominated_next_queries=False)
     return defaults
 
 

@@ -1,0 +1,290 @@
+"""The TD3-style actor-critic with Dataset Feasibility Functions that DCRL-DFG and DCRL-DFI both are.
+
+:class:`DFFActorCritic` holds what the two algorithms share (docs/design.md): the hyperparameters,
+the dataset constraint's settings, the TD3 actions of a step (:meth:`~DFFActorCritic._step_actions`),
+the target members' values at ``s'`` (:meth:`~DFFActorCritic._target_values`), the Polyak updates,
+the dual ascent on ``lambda``, the batch distances (:mod:`sb3_dcrl.common.distances`) and the public
+feasibility API. Each algorithm writes its own ``_train_step``.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.utils import polyak_update
+
+from sb3_dcrl.common.constraint import CostKind, DatasetConstraint, SearchKind
+from sb3_dcrl.common.distances import BatchDistances, BatchDraw, PrefetchingBatchDistances, StepActions
+from sb3_dcrl.common.offline import DatasetSpec, OfflineAlgorithm
+from sb3_dcrl.common.policies import DFF_TWINS, DCRLPolicy, EnsembleValues
+
+AlgorithmClass = TypeVar("AlgorithmClass", bound="type[DFFActorCritic]")
+
+
+class DFFActorCritic(OfflineAlgorithm):
+    """Base class of the DCRL algorithms: an offline TD3 actor-critic whose critic ensemble holds DFFs too.
+
+    :param policy: the policy model (``"MlpPolicy"``)
+    :param env: the environment (spaces and evaluation only; ``learn()`` never steps it)
+    :param dataset: an :class:`~sb3_dcrl.datasets.OfflineDataset`, a path or a registered name
+    :param learning_rate: learning rate of the actor and of the critic ensemble (Q and DFF)
+    :param batch_size: minibatch size
+    :param tau: Polyak coefficient of all target networks
+    :param gamma: discount of the Q-networks
+    :param policy_delay: the actor and the targets are updated every ``policy_delay`` steps (TD3)
+    :param target_policy_noise: std of the TD3 target smoothing noise
+    :param target_noise_clip: clip of the target smoothing noise
+    :param alpha: weight of the normalised Q term of the actor loss (TD3+BC's alpha)
+    :param beta: weight of the state part of the key ``[beta * s_hat, a]``
+    :param epsilon: tolerance of the cost ``h``; ``None`` calibrates it (see ``epsilon_percentile``)
+    :param epsilon_percentile: percentile of leave-one-out nearest-neighbour distances used as epsilon
+    :param cost_kind: ``"value"`` (``h = min(d, d_max) - epsilon``) or ``"binary"`` (``h = 1[d > epsilon]``)
+    :param d_max: clip of the distance in the value cost, > epsilon (``None``: ``epsilon + 2 * sqrt(action_dim)``)
+    :param dff_gamma: discount ``gamma_F`` of the DFF's reachability target (why 0.5: docs/dcrl_dfg.md)
+    :param dff_lower_bound_coef: weight ``c_lb`` of the DFF lower-bound term at the policy's actions
+    :param dff_target_noise: use the TD3 target action, smoothing noise included, as the DFF's next action
+        ``a'``; off by default: the DFF bootstraps with the deterministic target policy ``pi_target(s')``
+    :param lambda_init: DFF weight ``lambda`` of the actor loss (its start value under dual ascent)
+    :param lambda_lr: dual-ascent step ``eta``; 0 keeps ``lambda`` fixed
+    :param lambda_max: upper clip of ``lambda`` under dual ascent
+    :param normalize_states: normalise observations with the dataset statistics (policy and keys)
+    :param prefetch: search the next batch's exact distances in a worker thread while the networks update
+        (:class:`~sb3_dcrl.common.distances.PrefetchingBatchDistances`; speed: docs/benchmarks.md)
+    :param candidate_neighbours: nearest dataset states kept per dataset state as candidates of the exact
+        search (0: trajectory window only; ``None``: see :class:`~sb3_dcrl.common.constraint.DatasetConstraint`)
+    :param neighbour_window: trajectory neighbours used as candidates when ``candidate_neighbours=0``
+    :param search: exact search of the uncertified queries: ``"kdtree"``, ``"brute"`` or ``"auto"``
+    :param stats_window_size: SB3 logging window
+    :param tensorboard_log: tensorboard log folder
+    :param policy_kwargs: extra arguments of the policy (e.g. ``net_arch``)
+    :param verbose: verbosity
+    :param seed: random seed
+    :param device: PyTorch device
+    :param _init_setup_model: build the networks on creation
+    """
+
+    #: tolerance levels, each with its twin DFFs: one for DCRL_DFG, two for DCRL_DFI
+    dff_levels: ClassVar[int] = 1
+    #: DCRL_DFG's next-state shortcut (:class:`~sb3_dcrl.common.distances.BatchDistances`); off here
+    skip_dominated_next_queries: bool = False
+
+    def __init__(
+        self,
+        policy: str | type[DCRLPolicy],
+        env: GymEnv | str | None,
+        dataset: DatasetSpec | None = None,
+        learning_rate: float | Schedule = 3e-4,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        policy_delay: int = 2,
+        target_policy_noise: float = 0.2,
+        target_noise_clip: float = 0.5,
+        alpha: float = 2.5,
+        beta: float = 2.0,
+        epsilon: float | None = None,
+        epsilon_percentile: float = 90.0,
+        cost_kind: CostKind = "value",
+        d_max: float | None = None,
+        dff_gamma: float = 0.5,
+        dff_lower_bound_coef: float = 1.0,
+        dff_target_noise: bool = False,
+        lambda_init: float = 1.0,
+        lambda_lr: float = 0.0,
+        lambda_max: float = 100.0,
+        normalize_states: bool = True,
+        prefetch: bool = True,
+        candidate_neighbours: int | None = None,
+        neighbour_window: int = 2,
+        search: SearchKind = "auto",
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        _check_args(locals())
+        self.policy_delay = policy_delay
+        self.target_policy_noise = target_policy_noise
+        self.target_noise_clip = target_noise_clip
+        self.alpha = alpha
+        self.cost_kind: CostKind = cost_kind
+        self.beta = beta
+        self.epsilon = epsilon
+        self.epsilon_percentile = epsilon_percentile
+        self.d_max = d_max
+        self.lambda_ = float(lambda_init)
+        self.dff_gamma = dff_gamma
+        self.dff_lower_bound_coef = dff_lower_bound_coef
+        self.dff_target_noise = dff_target_noise
+        self.lambda_lr = lambda_lr
+        self.lambda_max = lambda_max
+        self.prefetch = prefetch
+        self.batch_distances: BatchDistances | None = None
+        self.candidate_neighbours = candidate_neighbours
+        self.neighbour_window = neighbour_window
+        self.search = search
+        super().__init__(
+            policy,
+            env,
+            dataset=dataset,
+            learning_rate=learning_rate,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            normalize_states=normalize_states,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=_init_setup_model,
+        )
+        self.policy_kwargs.setdefault("n_feasibility", DFF_TWINS * self.dff_levels)
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------------------------------ setup
+    def _constraint_kwargs(self) -> dict[str, Any]:
+        return {
+            "beta": self.beta,
+            "normalize_states": self.normalize_states,
+            "epsilon": self.epsilon,
+            "epsilon_percentile": self.epsilon_percentile,
+            "d_max": self.d_max,
+            "cost_kind": self.cost_kind,
+            "candidate_neighbours": self.candidate_neighbours,
+            "neighbour_window": self.neighbour_window,
+            # getattr: models saved before the option existed load with the default
+            "search": getattr(self, "search", "auto"),
+        }
+
+    def _on_dataset_attached(self, constraint: DatasetConstraint) -> None:
+        #: the epsilon in use (calibrated when ``epsilon=None``); saved with the model
+        self.epsilon_ = constraint.epsilon
+        self._end_training()
+        distances_class = PrefetchingBatchDistances if self.prefetch else BatchDistances
+        self.batch_distances = distances_class(constraint, self._draw, self.device, self.skip_dominated_next_queries)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "batch_distances"]
+
+    def _end_training(self) -> None:
+        if self.batch_distances is not None:
+            self.batch_distances.close()
+
+    # ------------------------------------------------------------------------------------------ public API
+    def feasibility(self, obs: np.ndarray, actions: np.ndarray, level: int = 1) -> np.ndarray:
+        """DFF value ``max_j F_j(s, a)`` of each pair (actions in the env's units): ``<= 0`` means inside the
+        tolerance ``level`` (1: epsilon; DCRL_DFI's 2: epsilon2). Works on a loaded model without its dataset."""
+        obs_t = self._obs_tensor(obs)
+        actions_t = self._scaled_action_tensor(actions, len(obs_t))
+        with th.no_grad():
+            values = self.policy.critic.dff(obs_t, actions_t, self._level(level))
+        return values.max(dim=1).values.cpu().numpy()
+
+    def state_feasibility(self, obs: np.ndarray, level: int = 1) -> np.ndarray:
+        """State view ``C(s) = max_j F_j(s, pi(s))`` at tolerance ``level``; the feasible zone is ``{s : C(s) <= 0}``."""
+        obs_t = self._obs_tensor(obs)
+        with th.no_grad():
+            values = self.policy.critic.dff(obs_t, self.actor(obs_t), self._level(level))
+        return values.max(dim=1).values.cpu().numpy()
+
+    def _level(self, level: int) -> int | None:
+        """The critic's DFF level for a tolerance level: ``None`` (all DFFs) when there is one level."""
+        if level not in range(1, self.dff_levels + 1):
+            names = "1 (epsilon1) or 2 (epsilon2)" if self.dff_levels == 2 else "1"
+            raise ValueError(f"level must be {names}, got {level!r}.")
+        return None if self.dff_levels == 1 else level
+
+    @property
+    def nn_timing(self) -> dict[str, float]:
+        """Time spent on nearest neighbours: :attr:`~sb3_dcrl.common.distances.BatchDistances.timing`
+        (all zeros without a dataset); the throughput benchmark reads it."""
+        if self.batch_distances is None:
+            return dict.fromkeys(("step", "candidates", "compute", "wait", "steps", "next_queries", "next_skipped"), 0.0)
+        return self.batch_distances.timing
+
+    def reset_nn_timing(self) -> None:
+        """Reset :attr:`nn_timing`."""
+        if self.batch_distances is not None:
+            self.batch_distances.reset_timing()
+
+    # ------------------------------------------------------------------------------------------ training parts
+    def _draw(self, batch_size: int, with_target_values: bool) -> BatchDraw:
+        """A batch of dataset transitions with its step's actions (and the target members at ``s'``)."""
+        assert self.replay_buffer is not None
+        samples = self.replay_buffer.sample(batch_size)
+        actions = self._step_actions(samples.observations, samples.next_observations)
+        target_values = None
+        if with_target_values:
+            target_values = self._target_values(samples.next_observations, actions.next, actions.dff_next)
+        return BatchDraw(samples, actions, target_values)
+
+    def _step_actions(self, obs: th.Tensor, next_obs: th.Tensor) -> StepActions:
+        """Without gradients: ``pi(s)``, the TD3 target action ``clip(pi_target(s') + clip(noise, -c, c), -1, 1)``
+        and the DFF's next action (``pi_target(s')``, or the TD3 target action when ``dff_target_noise``)."""
+        with th.no_grad():
+            policy_actions = self.actor(obs)
+            target_actions = self.actor_target(next_obs)
+            noise = th.randn_like(target_actions).mul_(self.target_policy_noise)
+            noise = noise.clamp_(-self.target_noise_clip, self.target_noise_clip)
+            noisy = (target_actions + noise).clamp_(-1.0, 1.0)
+        return StepActions(policy_actions, noisy, noisy if self.dff_target_noise else target_actions)
+
+    def _target_values(self, next_obs: th.Tensor, next_actions: th.Tensor, dff_next_actions: th.Tensor) -> EnsembleValues:
+        """All target members at ``s'`` in one batched pass: the Q targets at the TD3 target action, the DFF
+        targets ``F_j_target(s', a')`` at the DFF's next action."""
+        with th.no_grad():
+            return self.critic_target.values(next_obs, next_actions, None if self.dff_target_noise else dff_next_actions)
+
+    def _dual_ascent(self, violation: float) -> None:
+        """``lambda <- clip(lambda + eta * violation, 0, lambda_max)``; nothing when ``lambda_lr = 0``."""
+        if self.lambda_lr > 0.0:
+            self.lambda_ = float(np.clip(self.lambda_ + self.lambda_lr * violation, 0.0, self.lambda_max))
+
+    def _update_targets(self) -> None:
+        """Polyak update of the critic's and the actor's target networks."""
+        polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+        polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+
+
+def include_base_arguments(cls: AlgorithmClass) -> AlgorithmClass:
+    """Class decorator: the signature of ``cls.__init__``, which passes ``**kwargs`` on to
+    :class:`DFFActorCritic`, lists those arguments (keyword-only), so that ``inspect`` and ``help()`` see them."""
+    own = inspect.signature(cls.__init__).parameters.values()
+    named = [p for p in own if p.kind is not inspect.Parameter.VAR_KEYWORD]
+    names = {p.name for p in named}
+    inherited = [
+        p.replace(kind=inspect.Parameter.KEYWORD_ONLY)
+        for p in inspect.signature(DFFActorCritic.__init__).parameters.values()
+        if p.name not in names and p.name != "self"
+    ]
+    init: Callable[..., None] = cls.__init__  # type: ignore[misc]
+    init.__signature__ = inspect.Signature([*named, *inherited])  # type: ignore[attr-defined]
+    return cls
+
+
+def _check_args(kw: dict[str, Any]) -> None:
+    """Refuse bad hyperparameters with a message that names them."""
+    if not kw["beta"] > 0:
+        raise ValueError(f"beta must be > 0, got {kw['beta']}.")
+    if kw["policy_delay"] < 1:
+        raise ValueError(f"policy_delay must be >= 1, got {kw['policy_delay']}.")
+    if kw["cost_kind"] not in ("value", "binary"):
+        raise ValueError(f"cost_kind must be 'value' or 'binary', got {kw['cost_kind']!r}.")
+    if not 0.0 <= kw["dff_gamma"] < 1.0:
+        raise ValueError(f"dff_gamma must be in [0, 1), got {kw['dff_gamma']}.")
+    for name in ("lambda_init", "lambda_lr", "alpha"):
+        if kw[name] < 0:
+            raise ValueError(f"{name} must be >= 0, got {kw[name]}.")
+    if kw["epsilon"] is not None and kw["epsilon"] < 0:
+        raise ValueError(f"epsilon must be >= 0 or None (calibrated), got {kw['epsilon']}.")

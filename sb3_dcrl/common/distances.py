@@ -1,0 +1,323 @@
+"""Exact distances of a training batch, computed when the step asks or one batch ahead in a worker thread.
+
+A training step needs, at its batch, the exact distance ``d(s, pi(s))`` with its nearest dataset index
+and ``d(s', a')`` at the DFF's next action. :class:`BatchDistances` computes them when the step asks;
+:class:`PrefetchingBatchDistances` queues the next batch's searches in a worker thread while the networks
+update (its actions are then those of the networks one update earlier; the distances are exact for them).
+Both bound every query by its candidates on the training device first
+(:meth:`~sb3_dcrl.common.constraint.DatasetConstraint.candidate_bounds`), can leave out the next-state
+searches whose cost cannot change the DFF target, and count the time spent (:attr:`BatchDistances.timing`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+
+from sb3_dcrl.common.buffers import DatasetConstraintSamples
+from sb3_dcrl.common.constraint import CandidateQuery, DatasetConstraint, set_kdtree_threads
+from sb3_dcrl.common.policies import EnsembleValues
+
+#: the device tensors of a batch's search: ``d(s, pi(s))``, its nearest index, ``d(s', a')``, extra distances
+_Distances = tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None]
+
+
+class StepActions(NamedTuple):
+    """The actions a training step needs at its batch, computed without gradients before its update."""
+
+    #: ``pi(s)``, ``(B, action_dim)``
+    policy: th.Tensor
+    #: TD3's target action ``clip(pi_target(s') + clip(noise, -c, c), -1, 1)``, for the Q target
+    next: th.Tensor
+    #: the DFF's next action ``a'`` (``pi_target(s')``, or ``next`` itself with ``dff_target_noise``)
+    dff_next: th.Tensor
+
+
+class BatchDraw(NamedTuple):
+    """A sampled batch of dataset transitions and what its distance queries need."""
+
+    samples: DatasetConstraintSamples
+    actions: StepActions
+    #: the target members at ``s'``, drawn with the queries when the dominated shortcut needs them
+    target_values: EnsembleValues | None = None
+    #: further actions whose distance to the data is wanted at the batch's states, ``(k, B, action_dim)``
+    extra_actions: th.Tensor | None = None
+
+
+class TrainingBatch(NamedTuple):
+    """Transitions with the actions and exact distances a training step needs; real or model samples.
+
+    The first five fields are those of SB3's ``ReplayBufferSamples`` (``dones`` is 1 only for a true
+    termination); distances are column vectors ``(B, 1)``, like the rewards.
+    """
+
+    observations: th.Tensor
+    actions: th.Tensor
+    rewards: th.Tensor
+    next_observations: th.Tensor
+    dones: th.Tensor
+    #: ``d(s, a)`` of the batch's own pairs (0 for dataset pairs)
+    distances: th.Tensor
+    #: ``pi(s)``
+    policy_actions: th.Tensor
+    #: ``d(s, pi(s))``
+    policy_distances: th.Tensor
+    #: dataset index of the key nearest to ``(s, pi(s))``, ``(B,)``
+    nearest: th.Tensor
+    #: TD3's target action at ``s'``
+    next_actions: th.Tensor
+    #: the DFF's next action ``a'``
+    dff_next_actions: th.Tensor
+    #: ``d(s', a')``
+    next_distances: th.Tensor
+    #: the target members at ``s'`` when they were computed with the queries, else ``None``
+    target_values: EnsembleValues | None = None
+    #: distances of :attr:`BatchDraw.extra_actions`, ``(k, B, 1)``, when some were asked for
+    extra_distances: th.Tensor | None = None
+
+
+def concat_batches(batches: Sequence[TrainingBatch]) -> TrainingBatch:
+    """One batch of the rows of ``batches``, in order; a field is ``None`` only where it is in all of them."""
+    if len(batches) == 1:
+        return batches[0]
+    fields: list[Any] = []
+    for name, values in zip(TrainingBatch._fields, zip(*batches, strict=True), strict=True):
+        if all(value is None for value in values):
+            fields.append(None)
+        elif any(value is None for value in values):
+            raise ValueError(f"Cannot concatenate batches where only some have '{name}'.")
+        elif isinstance(values[0], EnsembleValues):
+            fields.append(EnsembleValues(*(th.cat(parts) for parts in zip(*values, strict=True))))
+        else:
+            fields.append(th.cat(values))
+    return TrainingBatch(*fields)
+
+
+class _Pending(NamedTuple):
+    draw: BatchDraw
+    distances: Future | _Distances
+
+
+class BatchDistances:
+    """Exact distances of each training batch, searched when the step asks for its batch.
+
+    :param constraint: the dataset constraint (candidate bounds, exact search, costs)
+    :param draw: ``draw(batch_size, with_target_values)``: a sampled batch with its actions, and the target
+        members at ``s'`` when ``with_target_values`` (the dominated shortcut decides with them)
+    :param device: device of the distance tensors
+    :param skip_dominated_next_queries: leave out the search of a next-state query whose cost cannot change
+        the DFF target (its candidate bound stands in for the distance: the targets are the same)
+    """
+
+    def __init__(
+        self,
+        constraint: DatasetConstraint,
+        draw: Callable[[int, bool], BatchDraw],
+        device: th.device,
+        skip_dominated_next_queries: bool = False,
+    ) -> None:
+        self.constraint = constraint
+        self.draw = draw
+        self.device = device
+        self.skip_dominated_next_queries = skip_dominated_next_queries
+        self._step_start = time.perf_counter()
+        self.reset_timing()
+
+    def reset_timing(self) -> None:
+        """Reset :attr:`timing`: cumulative seconds of the training steps (``step``), of the candidate bounds
+        (``candidates``), of the exact search (``compute``, in the worker when prefetching) and of the step
+        waiting for it (``wait``), the number of ``steps``, of next-state queries (``next_queries``) and of
+        those left out as dominated (``next_skipped``)."""
+        self.timing: dict[str, float] = dict.fromkeys(
+            ("step", "candidates", "compute", "wait", "steps", "next_queries", "next_skipped"), 0.0
+        )
+        self._timing_logged = dict(self.timing)
+
+    def next_batch(self, batch_size: int) -> TrainingBatch:
+        """Draw a batch and return it with its exact distances; starts the step's clock (:meth:`end_step`)."""
+        self._step_start = time.perf_counter()
+        return self._result(self._submit(self.draw(batch_size, self.skip_dominated_next_queries)))
+
+    def end_step(self, record: Callable[[str, float], None]) -> None:
+        """Count the step's time; every 100 steps, ``record`` the share of it spent on nearest neighbours.
+
+        ``time/nn_blocking_share`` is what the training loop loses (candidate bounds and waiting for the
+        search), ``time/nn_compute_share`` all nearest-neighbour work, partly overlapped when prefetching.
+        """
+        timing = self.timing
+        timing["step"] += time.perf_counter() - self._step_start
+        timing["steps"] += 1
+        if timing["steps"] % 100 == 0:
+            last = self._timing_logged
+            step = timing["step"] - last["step"]
+            blocking = timing["wait"] + timing["candidates"] - last["wait"] - last["candidates"]
+            compute = timing["compute"] + timing["candidates"] - last["compute"] - last["candidates"]
+            record("time/nn_blocking_share", blocking / step)
+            record("time/nn_compute_share", compute / step)
+            self._timing_logged = dict(timing)
+
+    def close(self) -> None:
+        """Drop any queued work (training stops)."""
+
+    # ------------------------------------------------------------------------------------------ internals
+    def _run(self, search: Callable[..., _Distances], *args: Any) -> Future | _Distances:
+        return search(*args)
+
+    def _submit(self, draw: BatchDraw) -> _Pending:
+        """Candidate bounds of a batch's queries (on the training device), then their exact search (:meth:`_run`)."""
+        start = time.perf_counter()
+        constraint, samples, actions = self.constraint, draw.samples, draw.actions
+        inside = samples.next_indices >= 0
+        policy_query = constraint.candidate_bounds(samples.indices, actions.policy)
+        next_query = constraint.candidate_bounds(samples.next_indices[inside], actions.dff_next[inside])
+        # Next states that are not dataset states (episode ends) need a full query, except true
+        # terminations, whose next state is never bootstrapped from.
+        outside = (~inside) & (samples.dones[:, 0] < 0.5)
+        n_queries = int(inside.sum()) + int(outside.sum())
+        next_bounds = next_query.bound  # the filtering below makes new arrays
+        searched = np.ones(len(next_bounds), dtype=bool)
+        if self.skip_dominated_next_queries:
+            if draw.target_values is None:
+                raise ValueError("skip_dominated_next_queries needs the target values at s' in the draw.")
+            searched, outside = self._undominated(draw.target_values.dff, inside, outside, next_query)
+            next_query = CandidateQuery(*(part[searched] for part in next_query))
+        extra_query = None
+        if draw.extra_actions is not None:
+            k = len(draw.extra_actions)
+            extra_query = constraint.candidate_bounds(samples.indices.repeat(k), draw.extra_actions.flatten(0, 1))
+        outside_query = (samples.next_observations[outside].cpu().numpy(), actions.dff_next[outside].cpu().numpy())
+        timing = self.timing
+        timing["next_queries"] += n_queries
+        timing["next_skipped"] += n_queries - int(searched.sum()) - int(outside.sum())
+        timing["candidates"] += time.perf_counter() - start
+        args = (policy_query, next_query, outside_query, inside.cpu().numpy(), outside.cpu().numpy(), next_bounds, searched)
+        return _Pending(draw, self._run(self._search, *args, extra_query))
+
+    def _undominated(
+        self, next_dff: th.Tensor, inside: th.Tensor, outside: th.Tensor, next_query: CandidateQuery
+    ) -> tuple[np.ndarray, th.Tensor]:
+        """Which next-state queries can change the DFF target: ``(searched, among the in-dataset next
+        states; outside, the remaining full queries)``.
+
+        The target takes ``max(h(s', a'), max_j F_j_target(s', a'))``, and ``h`` is non-decreasing in the
+        distance ``d``. A query bounded by ``d <= U`` with ``h(U) <= max_j F_j_target`` is dominated: any
+        ``d`` gives the same target, and ``U`` stands in for it. A full query (no candidates) is bounded
+        by ``h(d_max)``, the largest cost. The comparison uses the same float32 arithmetic as the target.
+        """
+        constraint = self.constraint
+        f_max = next_dff.max(dim=1).values.cpu()
+        bound_cost = constraint.cost_from_distance(th.as_tensor(next_query.bound))
+        # Certified queries cost no search: they stay, so that the statistics count them as certified.
+        searched = ~((bound_cost <= f_max[inside.cpu()]).numpy() & ~next_query.certified)
+        top_cost = constraint.cost_from_distance(th.tensor(constraint.d_max, dtype=th.float32))
+        outside = outside & ~(top_cost <= f_max).to(outside.device)
+        return searched, outside
+
+    def _search(
+        self,
+        policy_query: CandidateQuery,
+        next_query: CandidateQuery,
+        outside_query: tuple[np.ndarray, np.ndarray],
+        inside: np.ndarray,
+        outside: np.ndarray,
+        next_bounds: np.ndarray,
+        searched: np.ndarray,
+        extra_query: CandidateQuery | None,
+    ) -> _Distances:
+        """Exact ``d(s, pi(s))``, its nearest dataset index, ``d(s', a')`` and the extra distances; timed.
+
+        ``next_bounds`` are the candidate bounds of all in-dataset next states, ``searched`` those of
+        them in ``next_query``; the others are dominated and keep their bound (see :meth:`_undominated`).
+        Dominated next states outside the dataset (not in ``outside``) get ``d_max``."""
+        start = time.perf_counter()
+        constraint = self.constraint
+        # One search for the policy's and the next states' queries (a call has a fixed cost).
+        n_policy = len(policy_query.bound)
+        merged = CandidateQuery(*(np.concatenate([p, q]) for p, q in zip(policy_query, next_query, strict=True)))
+        distances, nearest_all = constraint.refine(*merged)
+        d_next = np.zeros(len(inside), dtype=np.float32)
+        d_inside = next_bounds.astype(np.float32)
+        d_inside[searched] = distances[n_policy:]
+        d_next[inside] = d_inside
+        # Not bootstrapped (true terminations) or dominated: any value in [d, d_max] gives the same target.
+        d_next[~inside & ~outside] = constraint.d_max
+        if outside.any():
+            d_next[outside] = constraint.query_scaled(*outside_query)[0]
+        d_extra = None if extra_query is None else th.as_tensor(constraint.refine(*extra_query)[0], device=self.device)
+        self.timing["compute"] += time.perf_counter() - start
+        return (
+            th.as_tensor(distances[:n_policy], device=self.device),
+            th.as_tensor(nearest_all[:n_policy], device=self.device),
+            th.as_tensor(d_next, device=self.device),
+            d_extra,
+        )
+
+    def _result(self, pending: _Pending) -> TrainingBatch:
+        """Wait for a batch's search (timed) and assemble its :class:`TrainingBatch`."""
+        wait_start = time.perf_counter()
+        found = pending.distances.result() if isinstance(pending.distances, Future) else pending.distances
+        self.timing["wait"] += time.perf_counter() - wait_start
+        d_policy, nearest, d_next, d_extra = found
+        samples, actions = pending.draw.samples, pending.draw.actions
+        extra_distances = None
+        if d_extra is not None:
+            extra_distances = d_extra.reshape(len(pending.draw.extra_actions), len(samples.rewards), 1)  # type: ignore[arg-type]
+        return TrainingBatch(
+            observations=samples.observations,
+            actions=samples.actions,
+            rewards=samples.rewards,
+            next_observations=samples.next_observations,
+            dones=samples.dones,
+            distances=th.zeros_like(samples.rewards),  # a dataset pair is a dataset key
+            policy_actions=actions.policy,
+            policy_distances=d_policy[:, None],
+            nearest=nearest,
+            next_actions=actions.next,
+            dff_next_actions=actions.dff_next,
+            next_distances=d_next[:, None],
+            target_values=pending.draw.target_values,
+            extra_distances=extra_distances,
+        )
+
+
+class PrefetchingBatchDistances(BatchDistances):
+    """:class:`BatchDistances` one batch ahead: the next batch is drawn, and its exact search queued in a
+    worker thread, before the current step's networks update (the search releases the GIL).
+
+    Takes the arguments of :class:`BatchDistances`.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._executor: ThreadPoolExecutor | None = None
+        self._pending: _Pending | None = None
+
+    def next_batch(self, batch_size: int) -> TrainingBatch:
+        self._step_start = time.perf_counter()
+        if self._pending is None or len(self._pending.draw.samples.indices) != batch_size:
+            self._pending = self._submit(self.draw(batch_size, self.skip_dominated_next_queries))
+        current = self._pending
+        # Queue the next batch's queries: they run while this step's networks update.
+        self._pending = self._submit(self.draw(batch_size, self.skip_dominated_next_queries))
+        return self._result(current)
+
+    def close(self) -> None:
+        if self._pending is not None and isinstance(self._pending.distances, Future):
+            self._pending.distances.result()
+        self._pending = None
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+
+    def _run(self, search: Callable[..., _Distances], *args: Any) -> Future | _Distances:
+        if self._executor is None:
+            # OpenMP's thread count is per calling thread: set pykdtree's to 1 in the worker as well.
+            self._executor = ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix="dcrl-nn", initializer=set_kdtree_threads, initargs=(1,)
+            )
+        return self._executor.submit(search, *args)

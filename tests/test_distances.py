@@ -1,0 +1,104 @@
+"""The batch distances of a training step: exact, the same in step or prefetched, extra queries, batches."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_dcrl import DCRL_DFG
+from sb3_dcrl.common.distances import (
+    BatchDistances,
+    BatchDraw,
+    PrefetchingBatchDistances,
+    TrainingBatch,
+    concat_batches,
+)
+
+SMALL = {"policy_kwargs": {"net_arch": [32, 32]}, "batch_size": 64, "seed": 0}
+
+
+@pytest.fixture()
+def model(pendulum_data, pendulum_env) -> DCRL_DFG:
+    return DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, prefetch=False, **SMALL)
+
+
+def test_batch_distances_are_exact(model: DCRL_DFG) -> None:
+    """d(s, pi(s)) with its nearest key, and d(s', a') inside episodes, equal a full search."""
+    batch = model.batch_distances.next_batch(128)
+    constraint = model.constraint
+    exact, nearest = constraint.query_scaled(batch.observations.numpy(), batch.policy_actions.numpy())
+    np.testing.assert_allclose(batch.policy_distances[:, 0].numpy(), exact, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(constraint.dataset_keys[batch.nearest.numpy()], constraint.dataset_keys[nearest], atol=1e-5)
+    bootstrapped = batch.dones[:, 0] < 0.5
+    next_exact = constraint.query_scaled(batch.next_observations.numpy(), batch.dff_next_actions.numpy())[0]
+    np.testing.assert_allclose(
+        batch.next_distances[bootstrapped, 0].numpy(), next_exact[bootstrapped.numpy()], rtol=1e-5, atol=1e-6
+    )
+    assert th.all(batch.distances == 0.0) and batch.extra_distances is None
+    assert batch.policy_distances.shape == batch.next_distances.shape == (128, 1)
+
+
+def test_prefetching_gives_the_batches_of_the_draws_in_order(model: DCRL_DFG) -> None:
+    """The prefetching object returns what a synchronous one gives for the same draws, one batch ahead."""
+    draws = [model._draw(64, False) for _ in range(3)]
+    inline = BatchDistances(model.constraint, lambda n, targets: draws[0], model.device)
+    queue = iter(draws)
+    ahead = PrefetchingBatchDistances(model.constraint, lambda n, targets: next(queue), model.device)
+    first = ahead.next_batch(64)  # draws 0 and queues 1
+    second = ahead.next_batch(64)  # returns 1, queues 2
+    ahead.close()
+    expected = inline.next_batch(64)
+    th.testing.assert_close(first.next_distances, expected.next_distances, rtol=0.0, atol=0.0)
+    th.testing.assert_close(first.policy_distances, expected.policy_distances, rtol=0.0, atol=0.0)
+    assert second.observations is draws[1].samples.observations
+    again = BatchDistances(model.constraint, lambda n, targets: draws[1], model.device).next_batch(64)
+    th.testing.assert_close(second.next_distances, again.next_distances, rtol=0.0, atol=0.0)
+    assert ahead._pending is None  # close() dropped the queued third batch
+
+
+def test_extra_actions_get_exact_distances_at_the_batch_states(model: DCRL_DFG) -> None:
+    """A draw may ask for the distances of further actions at its dataset states, e.g. sampled ones."""
+    draw = model._draw(32, False)
+    extra = th.rand(3, 32, 1) * 2.0 - 1.0
+    batch = BatchDistances(model.constraint, lambda n, targets: draw._replace(extra_actions=extra), model.device).next_batch(
+        32
+    )
+    assert batch.extra_distances is not None and batch.extra_distances.shape == (3, 32, 1)
+    obs = batch.observations.numpy()
+    for k in range(3):
+        exact = model.constraint.query_scaled(obs, extra[k].numpy())[0]
+        np.testing.assert_allclose(batch.extra_distances[k, :, 0].numpy(), exact, rtol=1e-5, atol=1e-6)
+
+
+def test_the_shortcut_needs_the_target_values(model: DCRL_DFG) -> None:
+    draw = model._draw(16, False)
+    distances = BatchDistances(model.constraint, lambda n, targets: draw, model.device, skip_dominated_next_queries=True)
+    with pytest.raises(ValueError, match="needs the target values"):
+        distances.next_batch(16)
+
+
+def test_step_timing_is_recorded_every_100_steps(model: DCRL_DFG) -> None:
+    records: dict[str, float] = {}
+    for _ in range(100):
+        model.batch_distances.next_batch(8)
+        model.batch_distances.end_step(records.__setitem__)
+    assert model.nn_timing["steps"] == 100 and model.nn_timing["step"] > 0
+    assert 0.0 <= records["time/nn_blocking_share"] <= 1.0 and 0.0 <= records["time/nn_compute_share"]
+    model.reset_nn_timing()
+    assert model.nn_timing["steps"] == 0
+
+
+def test_real_and_model_batches_concatenate(model: DCRL_DFG) -> None:
+    real = model.batch_distances.next_batch(8)
+    both = concat_batches([real, real])
+    assert isinstance(both, TrainingBatch) and len(both.observations) == 16 and both.target_values is None
+    th.testing.assert_close(both.next_distances[8:], real.next_distances)
+    assert concat_batches([real]) is real
+    with_targets = real._replace(
+        target_values=model._target_values(real.next_observations, real.next_actions, real.dff_next_actions)
+    )
+    assert concat_batches([with_targets, with_targets]).target_values.q.shape == (16, 2)
+    with pytest.raises(ValueError, match="only some have 'target_values'"):
+        concat_batches([real, with_targets])
+    assert isinstance(model._draw(8, True), BatchDraw)
