@@ -79,7 +79,7 @@ def test_policy_metrics_on_a_hand_built_case():
         return th.stack([f1, f1 - 1.0], dim=1)
 
     policy = SimpleNamespace(
-        obs_as_tensor=lambda o: th.as_tensor(o, dtype=th.float32), critic=SimpleNamespace(feasibility=feasibility)
+        obs_as_tensor=lambda o: th.as_tensor(o, dtype=th.float32), critic=SimpleNamespace(dff=feasibility)
     )
     model = SimpleNamespace(policy=policy, actor=actor)
     m = dd.policy_metrics(model, constraint, data.observations)

@@ -342,7 +342,7 @@ def policy_metrics(model: Any, constraint: DatasetConstraint, states: np.ndarray
     with th.no_grad():
         actions = model.actor(obs_t)
     actions = actions.detach().clone().requires_grad_(True)
-    f_max = policy.critic.feasibility(obs_t, actions).max(dim=1).values
+    f_max = policy.critic.dff(obs_t, actions).max(dim=1).values
     (gradient,) = th.autograd.grad(f_max.sum(), actions)
     scaled = actions.detach().cpu().numpy()
     distance, nearest = constraint.query_scaled(states, scaled)
