@@ -237,3 +237,18 @@ def test_safe_load_of_dcrl_dfi(tmp_path, pendulum_data) -> None:
     _same_predictions(model, loaded, pendulum_data.observations[:30])
     obs, actions = pendulum_data.observations[:30], pendulum_data.actions[:30]
     np.testing.assert_allclose(loaded.feasibility(obs, actions), model.feasibility(obs, actions), rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_docs_examples_run(tmp_path, monkeypatch) -> None:
+    """The Python blocks of docs/save_load.md, in order, in one namespace."""
+    import re
+
+    text = (Path(__file__).parents[1] / "docs" / "save_load.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert len(blocks) == 2
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    for block in blocks:
+        exec(compile(block, "docs/save_load.md", "exec"), namespace)
+    assert isinstance(namespace["model"], DCRL_DFG)

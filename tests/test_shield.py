@@ -193,7 +193,7 @@ def test_benchmark_experiment_writes_its_table(tmp_path) -> None:
 
     assert EXPERIMENTS["shield"] == "sb3_dcrl.benchmark.shield:cli"
     cli(["toycar", "--methods", "BC", "--steps", "20", "--episodes", "2", "--max-episode-steps", "15", "--out", str(tmp_path)])
-    results = json.loads((tmp_path / "metrics.json").read_text())["results"]["BC"]
+    results = json.loads((tmp_path / "metrics.json").read_text())["results"]["ToyCarTracking-v0"]["BC"]
     assert set(results) == {"monitor", "project"}
     for mode in results:
         assert len(results[mode]["episodes"]) == 2
@@ -201,4 +201,21 @@ def test_benchmark_experiment_writes_its_table(tmp_path) -> None:
     policy_rate = [e["proposed_ood_rate"] for e in results["monitor"]["episodes"]]
     assert monitor == policy_rate  # monitor mode changes nothing
     text = (tmp_path / "metrics.md").read_text()
-    assert "| BC | project |" in text and "n = 2 episodes" in text
+    assert "| ToyCarTracking-v0 | BC | project |" in text and "n = 2 episodes" in text
+
+
+@pytest.mark.slow
+def test_docs_examples_run(tmp_path, monkeypatch) -> None:
+    """The Python blocks of docs/shield.md, in order, in one namespace (the second uses the first's model)."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "docs" / "shield.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert len(blocks) == 2
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    for block in blocks:
+        exec(compile(block, "docs/shield.md", "exec"), namespace)
+    assert namespace["shield"].verdict == "dff"
+    assert (tmp_path / "dcrl_toycar.zip").exists()

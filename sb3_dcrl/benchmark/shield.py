@@ -10,7 +10,7 @@ folder; a trained model (its zip) is reused::
 
     python -m sb3_dcrl.benchmark shield toycar --steps 3000 --episodes 20 --out runs/shield_toycar
     python -m sb3_dcrl.benchmark shield go1 --transitions 10000 --steps 2000 --episodes 5 \\
-        --max-episode-steps 300 --out runs/shield_go1
+        --max-episode-steps 300 --methods DCRL_DFG BC --envs Go1-v0 Go1Rough-v0 Go1LowFriction-v0 --out runs/shield_go1
 
 Policies: ``DCRL_DFG`` (the env's hyperparameters of ``hyperparams/dcrl_dfg.yml``), its PRDC
 ablation (``lambda_init=0, nn_action_weight=1``) and behaviour cloning (``BC``).
@@ -145,15 +145,16 @@ TABLE_COLUMNS = (
 )
 
 
-def table(results: dict[str, dict[str, Any]], n_episodes: int) -> str:
-    """Markdown table: one row per (policy, mode), ``mean ± std`` over the episodes."""
-    header = "| policy | shield | " + " | ".join(title for _, title, _ in TABLE_COLUMNS) + " | ms/step |"
-    lines = [header, "|" + "---|" * (len(TABLE_COLUMNS) + 3)]
-    for name, modes in results.items():
-        for mode, row in modes.items():
-            stats = summarise(row["episodes"])
-            cells = [f"{fmt.format(stats[key][0])} ± {fmt.format(stats[key][1])}" for key, _, fmt in TABLE_COLUMNS]
-            lines.append(f"| {name} | {mode} | " + " | ".join(cells) + f" | {row['ms_per_step']:.2f} |")
+def table(results: dict[str, dict[str, dict[str, Any]]], n_episodes: int) -> str:
+    """Markdown table: one row per (env, policy, mode), ``mean ± std`` over the episodes."""
+    header = "| env | policy | shield | " + " | ".join(title for _, title, _ in TABLE_COLUMNS) + " | ms/step |"
+    lines = [header, "|" + "---|" * (len(TABLE_COLUMNS) + 4)]
+    for env_id, policies in results.items():
+        for name, modes in policies.items():
+            for mode, row in modes.items():
+                stats = summarise(row["episodes"])
+                cells = [f"{fmt.format(stats[key][0])} ± {fmt.format(stats[key][1])}" for key, _, fmt in TABLE_COLUMNS]
+                lines.append(f"| {env_id} | {name} | {mode} | " + " | ".join(cells) + f" | {row['ms_per_step']:.2f} |")
     return "\n".join(lines) + f"\n\nmean ± std over n = {n_episodes} episodes per row (the same reset seeds in every row)."
 
 
@@ -167,8 +168,11 @@ def run(
     eval_seed: int = 1000,
     max_episode_steps: int | None = None,
     transitions: int = 10_000,
-) -> dict[str, dict[str, Any]]:
-    """Train or reuse each method, run it in each shield mode, write ``metrics.json`` and ``metrics.md``."""
+    eval_env_ids: Sequence[str] | None = None,
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """Train or reuse each method, run it in each shield mode on each evaluation env (default: the
+    task's env; the Go1 variants are other grounds and loads than the data's), write ``metrics.json``
+    and ``metrics.md``; ``results[env_id][method][mode]``."""
     from sb3_dcrl.common.constraint import DatasetConstraint
     from sb3_dcrl.wrappers import Shield
 
@@ -189,20 +193,23 @@ def run(
         epsilon_percentile=hyperparams["epsilon_percentile"],
         candidate_neighbours=0,
     )
-    results: dict[str, dict[str, Any]] = {}
-    for name, policy in policies.items():
-        for mode in MODES:
-            start = time.perf_counter()
-            row = run_episodes(policy, env_id, Shield(constraint, mode=mode), n_episodes, eval_seed, max_episode_steps)  # type: ignore[arg-type]
-            stats = summarise(row["episodes"])
-            print(
-                f"{name} / {mode}: return {stats['return'][0]:.1f} ± {stats['return'][1]:.1f}, visited OOD rate "
-                f"{stats['ood_rate'][0]:.3f} ({time.perf_counter() - start:.0f} s)"
-            )
-            results.setdefault(name, {})[mode] = row
+    results: dict[str, dict[str, dict[str, Any]]] = {}
+    for eval_env in eval_env_ids or [env_id]:
+        for name, policy in policies.items():
+            for mode in MODES:
+                start = time.perf_counter()
+                shield = Shield(constraint, mode=mode)  # type: ignore[arg-type]
+                row = run_episodes(policy, eval_env, shield, n_episodes, eval_seed, max_episode_steps)
+                stats = summarise(row["episodes"])
+                print(
+                    f"{eval_env} / {name} / {mode}: return {stats['return'][0]:.1f} ± {stats['return'][1]:.1f}, "
+                    f"visited OOD rate {stats['ood_rate'][0]:.3f} ({time.perf_counter() - start:.0f} s)"
+                )
+                results.setdefault(eval_env, {}).setdefault(name, {})[mode] = row
     settings = {
         "task": task,
         "env_id": env_id,
+        "eval_env_ids": list(eval_env_ids or [env_id]),
         "dataset": str(data),
         "steps": steps,
         "seed": seed,
@@ -232,6 +239,7 @@ def cli(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--eval-seed", type=int, default=1000, help="reset seed of the first evaluation episode")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="shorter evaluation episodes")
     parser.add_argument("--transitions", type=int, default=10_000, help="size of the generated Go1 dataset")
+    parser.add_argument("--envs", nargs="+", default=None, help="evaluation envs (default: the task's env)")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.episodes < 1:
         parser.error("--steps and --episodes must be >= 1")
@@ -245,4 +253,5 @@ def cli(argv: Sequence[str] | None = None) -> None:
         args.eval_seed,
         args.max_episode_steps,
         args.transitions,
+        args.envs,
     )
