@@ -79,6 +79,8 @@ class TrainingBatch(NamedTuple):
     target_values: EnsembleValues | None = None
     #: distances of :attr:`BatchDraw.extra_actions`, ``(k, B, 1)``, when some were asked for
     extra_distances: th.Tensor | None = None
+    #: :attr:`BatchDraw.extra_actions` themselves, ``(k, B, action_dim)``
+    extra_actions: th.Tensor | None = None
 
 
 def concat_batches(batches: Sequence[TrainingBatch]) -> TrainingBatch:
@@ -282,6 +284,7 @@ class BatchDistances:
             next_distances=d_next[:, None],
             target_values=pending.draw.target_values,
             extra_distances=extra_distances,
+            extra_actions=pending.draw.extra_actions,
         )
 
 

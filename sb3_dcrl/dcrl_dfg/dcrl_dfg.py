@@ -22,13 +22,16 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
 from sb3_dcrl.common.actor_critic import DFFActorCritic, include_base_arguments
-from sb3_dcrl.common.distances import TrainingBatch
+from sb3_dcrl.common.distances import BatchDraw, TrainingBatch
 from sb3_dcrl.common.feasibility import dff_loss, reachability_target
 from sb3_dcrl.common.offline import DatasetSpec
 from sb3_dcrl.common.policies import DCRLPolicy
 from sb3_dcrl.dcrl_dfg.policies import MlpPolicy
 
 SelfDCRL_DFG = TypeVar("SelfDCRL_DFG", bound="DCRL_DFG")
+
+#: noise scales of the lower-bound actions, as fractions of ``dff_lower_bound_noise`` (0 keeps pi(s) itself)
+LOWER_BOUND_LADDER = (0.0, 0.125, 0.25, 0.5, 1.0)
 
 
 @include_base_arguments
@@ -46,6 +49,12 @@ class DCRL_DFG(DFFActorCritic):
     :param skip_dominated_next_queries: leave out the exact search of a next-state query whose cost cannot
         change the DFF target (the targets are the same; with ``prefetch`` the decision uses the target
         networks one update earlier). Off by default (measured: docs/benchmarks.md)
+    :param dff_lower_bound_noise: largest noise scale ``sigma`` of the actions where the lower bound
+        ``F(s, a) >= h(s, a)`` is enforced: batch state ``i`` takes ``pi(s) + sigma_i * xi`` (clipped to the box),
+        ``sigma_i`` cycling over ``sigma * (0, 1/8, 1/4, 1/2, 1)``, with its exact cost. 0: at ``pi(s)`` only
+        (the ablation table: docs/dcrl_dfg.md)
+    :param dff_lower_bound_uniform: share of the batch states whose lower-bound action is drawn uniformly
+        from the action box instead
     :param _init_setup_model: build the networks on creation
     """
 
@@ -58,13 +67,22 @@ class DCRL_DFG(DFFActorCritic):
         dataset: DatasetSpec | None = None,
         nn_action_weight: float = 0.0,
         skip_dominated_next_queries: bool = False,
+        dff_lower_bound_noise: float = 0.0,
+        dff_lower_bound_uniform: float = 0.0,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
         if nn_action_weight < 0:
             raise ValueError(f"nn_action_weight must be >= 0, got {nn_action_weight}.")
+        if dff_lower_bound_noise < 0 or not 0.0 <= dff_lower_bound_uniform <= 1.0:
+            raise ValueError(
+                f"dff_lower_bound_noise must be >= 0 and dff_lower_bound_uniform in [0, 1], got "
+                f"{dff_lower_bound_noise} and {dff_lower_bound_uniform}."
+            )
         self.nn_action_weight = nn_action_weight
         self.skip_dominated_next_queries = skip_dominated_next_queries
+        self.dff_lower_bound_noise = dff_lower_bound_noise
+        self.dff_lower_bound_uniform = dff_lower_bound_uniform
         super().__init__(policy, env, dataset=dataset, _init_setup_model=_init_setup_model, **kwargs)
 
     def learn(
@@ -77,6 +95,26 @@ class DCRL_DFG(DFFActorCritic):
         progress_bar: bool = False,
     ) -> SelfDCRL_DFG:
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
+
+    def _draw(self, batch_size: int, with_target_values: bool) -> BatchDraw:
+        """The base's batch, plus the lower-bound actions when they are sampled (their exact distances are
+        searched with the batch's)."""
+        draw = super()._draw(batch_size, with_target_values)
+        if self.dff_lower_bound_noise == 0.0 and self.dff_lower_bound_uniform == 0.0:
+            return draw
+        return draw._replace(extra_actions=self._lower_bound_actions(draw.actions.policy)[None])
+
+    def _lower_bound_actions(self, policy_actions: th.Tensor) -> th.Tensor:
+        """``pi(s) + sigma_i * xi`` with ``sigma_i`` cycling over the noise ladder, the last rows uniform."""
+        n, dim = policy_actions.shape
+        with th.no_grad():
+            ladder = th.tensor(LOWER_BOUND_LADDER, device=policy_actions.device) * self.dff_lower_bound_noise
+            sigma = ladder[th.arange(n, device=policy_actions.device) % len(ladder)][:, None]
+            actions = (policy_actions + sigma * th.randn_like(policy_actions)).clamp_(-1.0, 1.0)
+            n_uniform = round(self.dff_lower_bound_uniform * n)
+            if n_uniform:
+                actions[n - n_uniform :] = th.rand(n_uniform, dim, device=actions.device) * 2.0 - 1.0
+        return actions
 
     def _train_step(self, batch_size: int) -> None:
         # Sample a batch with pi(s), the TD3 target actions and their exact distances to the data
@@ -96,12 +134,16 @@ class DCRL_DFG(DFFActorCritic):
                 cost(batch.distances), cost(batch.next_distances), next_values.dff, batch.dones, self.dff_gamma
             )
             policy_cost = cost(batch.policy_distances)
+            # The lower bound F >= h at pi(s), or at the sampled actions around it, each with its exact cost.
+            bound_actions, bound_cost = batch.policy_actions, policy_cost
+            if batch.extra_actions is not None and batch.extra_distances is not None:
+                bound_actions, bound_cost = batch.extra_actions[0], cost(batch.extra_distances[0])
 
-        # Critic and DFF update: the fused ensemble at the dataset pairs, its DFFs at the policy's pairs.
+        # Critic and DFF update: the fused ensemble at the dataset pairs, its DFFs at the lower-bound pairs.
         data_values = self.critic.values(batch.observations, batch.actions)
-        policy_f = self.critic.dff(batch.observations, batch.policy_actions)
+        bound_f = self.critic.dff(batch.observations, bound_actions)
         critic_loss = F.mse_loss(data_values.q, target_q.expand_as(data_values.q)) * self.critic.n_critics
-        f_loss, f_regression = dff_loss(data_values.dff, target_f, policy_f, policy_cost, self.dff_lower_bound_coef)
+        f_loss, f_regression = dff_loss(data_values.dff, target_f, bound_f, bound_cost, self.dff_lower_bound_coef)
         self.critic.optimizer.zero_grad()
         (critic_loss + f_loss).backward()
         self.critic.optimizer.step()

@@ -1,0 +1,82 @@
+"""The DFF lower bound F(s, a) >= h(s, a) at sampled actions: the actions, their exact costs, the loss."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_dcrl import DCRL_DFG
+from sb3_dcrl.common.feasibility import dff_loss
+from sb3_dcrl.dcrl_dfg.dcrl_dfg import LOWER_BOUND_LADDER
+
+SMALL = {"policy_kwargs": {"net_arch": [32, 32]}, "batch_size": 64, "seed": 0, "prefetch": False}
+
+
+def brute_force_distances(model: DCRL_DFG, obs: np.ndarray, scaled_actions: np.ndarray) -> np.ndarray:
+    """min_i ||[beta * s_hat, a] - k_i|| over every dataset key, by a full numpy scan."""
+    constraint = model.constraint
+    keys = np.concatenate([model.beta * constraint.normalize_obs(obs), scaled_actions], axis=1).astype(np.float64)
+    data = constraint.dataset_keys.astype(np.float64)
+    return np.sqrt(((keys[:, None, :] - data[None, :, :]) ** 2).sum(-1)).min(axis=1)
+
+
+def test_the_lower_bound_actions_follow_the_noise_ladder_and_the_uniform_share(pendulum_data, pendulum_env):
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_noise=0.8, **SMALL)
+    policy = th.full((1000, 1), 0.1)
+    th.manual_seed(0)
+    actions = model._lower_bound_actions(policy)
+    n_ladder = len(LOWER_BOUND_LADDER)
+    # sigma = 0 keeps pi(s) itself; the spread of each other rung is its scale (the clip aside).
+    assert th.equal(actions[::n_ladder], policy[::n_ladder])
+    for rung, fraction in enumerate(LOWER_BOUND_LADDER[1:-1], start=1):
+        assert (actions[rung::n_ladder] - 0.1).std().item() == pytest.approx(0.8 * fraction, rel=0.2)
+    assert actions.abs().max() <= 1.0
+    uniform = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_uniform=0.25, **SMALL)
+    drawn = uniform._lower_bound_actions(policy)
+    assert th.equal(drawn[:750], policy[:750])  # no noise asked: pi(s)
+    assert drawn[750:].std().item() == pytest.approx(2.0 / np.sqrt(12.0), rel=0.15) and drawn[750:].abs().max() <= 1.0
+
+
+def test_the_lower_bound_costs_are_exact_and_enter_the_loss(pendulum_data, pendulum_env):
+    """Each step's lower-bound pairs get their exact cost (brute force), and the DFF loss uses them, not pi(s)."""
+    model = DCRL_DFG(
+        "MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_noise=1.0, dff_lower_bound_uniform=0.25, **SMALL
+    )
+    batch = model.batch_distances.next_batch(64)
+    assert batch.extra_actions is not None and batch.extra_distances is not None
+    obs, actions = batch.observations.numpy(), batch.extra_actions[0].numpy()
+    exact = brute_force_distances(model, obs, actions)
+    np.testing.assert_allclose(batch.extra_distances[0, :, 0].numpy(), exact, rtol=1e-5, atol=1e-5)
+    assert not th.equal(batch.extra_actions[0], batch.policy_actions)  # noise and uniform rows differ from pi(s)
+    # The loss the step computes, by hand: relu(h - F)^2 at the sampled pairs, averaged, times the twins.
+    cost = model.constraint.cost_from_distance(batch.extra_distances[0])
+    with th.no_grad():
+        bound_f = model.critic.dff(batch.observations, batch.extra_actions[0])
+        data_f = model.critic.values(batch.observations, batch.actions).dff
+    target = th.zeros(64, 1)
+    total, regression = dff_loss(data_f, target, bound_f, cost, lower_bound_coef=1.0)
+    by_hand = ((data_f - target) ** 2).mean() * 2 + th.relu(cost - bound_f).pow(2).mean() * 2
+    assert total.item() == pytest.approx(by_hand.item(), rel=1e-6)
+    assert regression.item() == pytest.approx((((data_f - target) ** 2).mean() * 2).item(), rel=1e-6)
+
+
+def test_training_with_sampled_lower_bounds_raises_the_dff_at_far_actions(pendulum_data, pendulum_env):
+    """After a short training, F at uniform actions far from the data is above F at the dataset pairs."""
+    model = DCRL_DFG(
+        "MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_noise=1.0, dff_lower_bound_uniform=0.2, **SMALL
+    )
+    model.learn(600)
+    obs, actions = pendulum_data.observations[:500], pendulum_data.actions[:500]
+    far = np.random.default_rng(0).uniform(-2.0, 2.0, size=actions.shape).astype(np.float32)
+    d_far = model.constraint.distance(obs, far)
+    far_mask = d_far > 2 * model.epsilon_
+    assert far_mask.sum() > 50
+    assert np.median(model.feasibility(obs[far_mask], far[far_mask])) > np.median(model.feasibility(obs, actions))
+
+
+def test_bad_lower_bound_arguments_are_refused(pendulum_data, pendulum_env):
+    with pytest.raises(ValueError, match="dff_lower_bound_noise"):
+        DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_noise=-1.0)
+    with pytest.raises(ValueError, match="dff_lower_bound_uniform"):
+        DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_uniform=1.5)
