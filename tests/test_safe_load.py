@@ -204,6 +204,13 @@ def test_tensor_file_with_a_pickle_is_refused(tmp_path, saved) -> None:
     assert not marker.exists()
 
 
+def test_load_safe_refuses_classes_without_a_safe_mode(saved) -> None:
+    from stable_baselines3 import TD3
+
+    with pytest.raises(TypeError, match=r"TD3\.load has no safe mode"):
+        load_safe(TD3, saved[0])
+
+
 def test_not_a_model(tmp_path) -> None:
     (tmp_path / "x.zip").write_bytes(b"not a zip")
     with pytest.raises(UnsafeLoadError, match="is not a zip file"):

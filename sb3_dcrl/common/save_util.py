@@ -39,19 +39,17 @@ import os
 import pathlib
 import re
 import zipfile
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.save_util import open_path
 from stable_baselines3.common.type_aliases import GymEnv, TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.utils import ConstantSchedule, FloatSchedule, LinearSchedule
 
-if TYPE_CHECKING:
-    from sb3_dcrl.common.offline import OfflineAlgorithm
-
-SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithm")
+SelfAlgorithm = TypeVar("SelfAlgorithm", bound=BaseAlgorithm)
 
 #: pickled entries the model re-creates itself: loaded as ``None``
 RECREATED_AS_NONE = ("_last_obs", "_last_original_obs", "_last_episode_starts", "ep_info_buffer", "ep_success_buffer")
@@ -226,7 +224,7 @@ def _read_zip(path: str | pathlib.Path | io.BufferedIOBase) -> tuple[str, dict[s
 
 
 def safe_custom_objects(
-    cls: type[OfflineAlgorithm],
+    cls: type[BaseAlgorithm],
     path: str | pathlib.Path | io.BufferedIOBase,
     env: GymEnv | None = None,
     custom_objects: dict[str, Any] | None = None,
@@ -273,13 +271,13 @@ def safe_custom_objects(
 
 
 def load_safe(
-    cls: type[SelfOffline],
+    cls: type[SelfAlgorithm],
     path: str | pathlib.Path | io.BufferedIOBase,
     env: GymEnv | None = None,
     device: th.device | str = "auto",
     custom_objects: dict[str, Any] | None = None,
     **kwargs: Any,
-) -> SelfOffline:
+) -> SelfAlgorithm:
     """``cls.load(path, env, ...)`` without unpickling anything from the file (see the module docstring).
 
     :param cls: ``DCRL_DFG``, ``DCRL_DFI`` or another :class:`~sb3_dcrl.common.offline.OfflineAlgorithm`
@@ -290,5 +288,10 @@ def load_safe(
     :param kwargs: further arguments of ``load`` (``print_system_info``, ``force_reset``, attribute overrides)
     :return: the loaded model
     :raises UnsafeLoadError: for a file the safe load cannot rebuild
+    :raises TypeError: for a class whose ``load`` has no ``safe`` argument (not an ``OfflineAlgorithm``)
     """
+    if "safe" not in inspect.signature(cls.load).parameters:
+        raise TypeError(
+            f"load_safe() supports sb3_dcrl's algorithms (OfflineAlgorithm subclasses); {cls.__name__}.load has no safe mode."
+        )
     return cls.load(path, env=env, device=device, custom_objects=custom_objects, safe=True, **kwargs)  # type: ignore[return-value]
