@@ -80,3 +80,36 @@ def test_bad_lower_bound_arguments_are_refused(pendulum_data, pendulum_env):
         DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_noise=-1.0)
     with pytest.raises(ValueError, match="dff_lower_bound_uniform"):
         DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_uniform=1.5)
+
+
+def test_the_immediate_cost_is_the_distance_to_the_nearest_key_by_hand(pendulum_data, pendulum_env):
+    """distance_through_key gives ||[beta s_hat, a] - k_nn|| for a new action a (brute force on that key), and
+    its gradient points from the key's action to a."""
+    from sb3_dcrl.common.feasibility import distance_through_key
+
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **SMALL)
+    batch = model.batch_distances.next_batch(64)
+    keys = model.constraint.dataset_keys[batch.nearest.numpy()]
+    new = (batch.policy_actions + 0.3 * th.randn_like(batch.policy_actions)).clamp(-1, 1).requires_grad_(True)
+    key_actions = th.as_tensor(keys[:, -1:])
+    distance = distance_through_key(new, batch.policy_actions, batch.policy_distances[:, 0], key_actions)
+    query = np.concatenate([model.beta * model.constraint.normalize_obs(batch.observations.numpy()), new.detach().numpy()], 1)
+    np.testing.assert_allclose(distance.detach().numpy(), np.linalg.norm(query - keys, axis=1), rtol=1e-4, atol=1e-5)
+    distance.sum().backward()
+    expected = (new.detach() - key_actions) / distance.detach()[:, None]
+    th.testing.assert_close(new.grad, expected, rtol=1e-4, atol=1e-5)
+
+
+def test_the_actor_options_train(pendulum_data, pendulum_env):
+    for options in (
+        {"dff_term_normalized": True},
+        {"cost_action_weight": 1.0},
+        {"lambda_lr": 0.01, "lambda_dual": "ood_rate", "lambda_ood_target": 0.0},
+    ):
+        model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **SMALL, **options)
+        model.learn(20)
+        assert all(th.isfinite(p).all() for p in model.policy.parameters())
+    # Every sampled pi(s) counts against a target rate of 0: lambda can only grow.
+    assert model.lambda_ >= 1.0
+    with pytest.raises(ValueError, match="lambda_dual"):
+        DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, lambda_dual="other")

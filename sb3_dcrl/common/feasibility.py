@@ -1,4 +1,4 @@
-"""The Dataset Feasibility Function (DFF): reachability target and loss (DESIGN.md §3).
+"""The Dataset Feasibility Function (DFF): reachability target and loss (docs/design.md).
 
 ``F(s, a)`` estimates the worst future violation ``max_t h(s_t, a_t)`` with ``a_0 = a`` and
 ``a_t = pi(s_t)`` afterwards, where ``h > 0`` is a violation. It is learned with the discounted
@@ -65,3 +65,22 @@ def dff_loss(
         return regression, regression
     lower = th.relu(policy_cost - policy_feasibility).pow(2).mean() * n
     return regression + lower_bound_coef * lower, regression
+
+
+def distance_through_key(
+    actions: th.Tensor, searched_actions: th.Tensor, searched_distances: th.Tensor, key_actions: th.Tensor
+) -> th.Tensor:
+    """The distance of ``(s, a)`` to the dataset key found nearest to ``(s, a_searched)``, differentiable in ``a``.
+
+    The key is ``[beta * s_hat_k, a_k]``; the query ``[beta * s_hat, a]`` differs from it by a state part that
+    does not depend on the action, so ``d^2 = d_searched^2 - ||a_searched - a_k||^2 + ||a - a_k||^2``. Its
+    gradient in ``a`` is ``(a - a_k) / d``: away from the key's action.
+
+    :param actions: ``a``, ``(B, action_dim)``
+    :param searched_actions: the actions the search was made with, ``(B, action_dim)``
+    :param searched_distances: their exact distances, ``(B,)``
+    :param key_actions: ``a_k``, the action part of each nearest key, ``(B, action_dim)``
+    :return: ``(B,)``
+    """
+    state_part = (searched_distances.pow(2) - (searched_actions - key_actions).pow(2).sum(dim=1)).clamp(min=0.0)
+    return (state_part + (actions - key_actions).pow(2).sum(dim=1)).clamp(min=1e-12).sqrt()

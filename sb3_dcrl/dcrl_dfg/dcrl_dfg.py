@@ -23,7 +23,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
 from sb3_dcrl.common.actor_critic import DFFActorCritic, include_base_arguments
 from sb3_dcrl.common.distances import BatchDraw, TrainingBatch
-from sb3_dcrl.common.feasibility import dff_loss, reachability_target
+from sb3_dcrl.common.feasibility import dff_loss, distance_through_key, reachability_target
 from sb3_dcrl.common.offline import DatasetSpec
 from sb3_dcrl.common.policies import DCRLPolicy
 from sb3_dcrl.dcrl_dfg.policies import MlpPolicy
@@ -55,10 +55,24 @@ class DCRL_DFG(DFFActorCritic):
         (the ablation table: docs/dcrl_dfg.md)
     :param dff_lower_bound_uniform: share of the batch states whose lower-bound action is drawn uniformly
         from the action box instead
+    :param dff_term_normalized: divide the actor's DFF term by ``mean|max_j F_j|`` (at least epsilon, no
+        gradient), as TD3+BC divides its Q term by ``mean|Q|``
+    :param cost_action_weight: weight of the exact immediate cost ``relu(h(s, pi(s)))`` in the actor loss,
+        differentiable through the nearest dataset key of the batch (0: off)
+    :param lambda_dual: what dual ascent on lambda (``lambda_lr > 0``) drives to zero: ``"dff"``, the mean of
+        ``max_j F_j(s, pi(s))``, or ``"ood_rate"``, the batch's out-of-distribution rate minus ``lambda_ood_target``
+    :param lambda_ood_target: the target out-of-distribution rate of ``lambda_dual="ood_rate"``
     :param _init_setup_model: build the networks on creation
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+    # Class-level defaults: a model saved before these options existed loads and trains as it did.
+    dff_lower_bound_noise = 0.0
+    dff_lower_bound_uniform = 0.0
+    dff_term_normalized = False
+    cost_action_weight = 0.0
+    lambda_dual = "dff"
+    lambda_ood_target = 0.05
 
     def __init__(
         self,
@@ -69,6 +83,10 @@ class DCRL_DFG(DFFActorCritic):
         skip_dominated_next_queries: bool = False,
         dff_lower_bound_noise: float = 0.0,
         dff_lower_bound_uniform: float = 0.0,
+        dff_term_normalized: bool = False,
+        cost_action_weight: float = 0.0,
+        lambda_dual: str = "dff",
+        lambda_ood_target: float = 0.05,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -81,8 +99,17 @@ class DCRL_DFG(DFFActorCritic):
             )
         self.nn_action_weight = nn_action_weight
         self.skip_dominated_next_queries = skip_dominated_next_queries
+        if cost_action_weight < 0 or lambda_dual not in ("dff", "ood_rate"):
+            raise ValueError(
+                f"cost_action_weight must be >= 0 and lambda_dual 'dff' or 'ood_rate', got {cost_action_weight}, "
+                f"{lambda_dual!r}."
+            )
         self.dff_lower_bound_noise = dff_lower_bound_noise
         self.dff_lower_bound_uniform = dff_lower_bound_uniform
+        self.dff_term_normalized = dff_term_normalized
+        self.cost_action_weight = cost_action_weight
+        self.lambda_dual = lambda_dual
+        self.lambda_ood_target = lambda_ood_target
         super().__init__(policy, env, dataset=dataset, _init_setup_model=_init_setup_model, **kwargs)
 
     def learn(
@@ -161,23 +188,38 @@ class DCRL_DFG(DFFActorCritic):
         self.batch_distances.end_step(self._record)
 
     def _actor_step(self, batch: TrainingBatch) -> None:
-        """``-(alpha / mean|Q1|) Q1 + lambda max_j F_j`` at ``pi(s)`` (+ PRDC's term), then dual ascent on lambda."""
+        """``-(alpha / mean|Q1|) Q1 + lambda max_j F_j`` at ``pi(s)`` (+ PRDC's term, + the immediate cost), then
+        dual ascent on lambda."""
         actions = self.actor(batch.observations)
         q1, f_values = self.critic.q1_and_dff(batch.observations, actions)  # Q2 .. Qn take no part
         f_max = f_values.max(dim=1).values
         q_weight = self.alpha / q1.abs().mean().detach().clamp(min=1e-6)
-        actor_loss = -q_weight * q1.mean() + self.lambda_ * f_max.mean()
-        if self.nn_action_weight > 0.0:
+        f_term = f_max.mean()
+        if self.dff_term_normalized:
+            # Like TD3+BC's alpha / mean|Q|: the DFF term at unit scale, whatever the size of epsilon and d_max.
+            f_term = f_term / f_max.abs().mean().detach().clamp(min=self.epsilon_)
+        actor_loss = -q_weight * q1.mean() + self.lambda_ * f_term
+        if self.nn_action_weight > 0.0 or self.cost_action_weight > 0.0:
             nn_actions = self.replay_buffer._tensors["actions"][batch.nearest]  # type: ignore[union-attr]
-            nn_term = (actions - nn_actions).pow(2).sum(dim=1).mean()
-            actor_loss = actor_loss + self.nn_action_weight * nn_term
-            self._record("train/nn_action_loss", nn_term.item())
+            nn_gap = (actions - nn_actions).pow(2).sum(dim=1)
+        if self.nn_action_weight > 0.0:
+            actor_loss = actor_loss + self.nn_action_weight * nn_gap.mean()
+            self._record("train/nn_action_loss", nn_gap.mean().item())
+        if self.cost_action_weight > 0.0:
+            distance = distance_through_key(actions, batch.policy_actions, batch.policy_distances[:, 0], nn_actions)
+            immediate = th.relu(distance.clamp(max=self.constraint.d_max) - self.epsilon_).mean()
+            actor_loss = actor_loss + self.cost_action_weight * immediate
+            self._record("train/immediate_cost", immediate.item())
         self.actor.optimizer.zero_grad()
         # Gradients for the actor only: the critic's would be thrown away (it zeroes them before its step).
         actor_loss.backward(inputs=list(self.actor.parameters()))
         self.actor.optimizer.step()
         mean_f = f_max.mean().item()
-        self._dual_ascent(mean_f)  # on the constraint mean_j max F_j(s, pi(s)) <= 0
+        if self.lambda_dual == "ood_rate":
+            # On the constraint: share of pi(s) out of distribution <= lambda_ood_target.
+            self._dual_ascent((batch.policy_distances > self.epsilon_).float().mean().item() - self.lambda_ood_target)
+        else:
+            self._dual_ascent(mean_f)  # on the constraint mean_j max F_j(s, pi(s)) <= 0
         self._record("train/actor_loss", actor_loss.item())
         self._record("train/policy_dff", mean_f)
         self._record("train/lambda", self.lambda_)
