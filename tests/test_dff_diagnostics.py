@@ -207,3 +207,17 @@ def test_report_only_rewrites_from_the_json(pendulum_data, tmp_path, capsys):
     assert "**At step 4**" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="no results"):
         dd.cli(["--report-only", "--out", str(tmp_path / "none")])
+
+
+def test_run_reuses_the_matching_runs_of_its_folder(pendulum_data, tmp_path):
+    out, prdc = tmp_path / "diag", {"prdc": dd.BUILTIN_VARIANTS["prdc"]}
+    kwargs = {"steps": 2, "every": 2, "n_states": 30, "out": out, "progress_bar": False}
+    first = dd.run(pendulum_data, "Pendulum-v1", prdc, seeds=[0], **kwargs)
+    more = dd.run(pendulum_data, "Pendulum-v1", {**prdc, "g": {"dff_gamma": 0.1}}, seeds=[1, 0], **kwargs)
+    assert [(r["variant"], r["seed"]) for r in more["runs"]] == [("prdc", 1), ("g", 1), ("prdc", 0), ("g", 0)]
+    assert more["runs"][2]["seconds"] == first["runs"][0]["seconds"]  # reused, not trained again
+    assert dd._nan_to_none(more["runs"][2]["rows"]) == dd._nan_to_none(first["runs"][0]["rows"])
+    with pytest.raises(ValueError, match="other settings \\(steps differ\\)"):
+        dd.run(pendulum_data, "Pendulum-v1", prdc, seeds=[0], **(kwargs | {"steps": 3}))
+    fresh = dd.run(pendulum_data, "Pendulum-v1", prdc, seeds=[0], resume=False, **(kwargs | {"steps": 3}))
+    assert [row["step"] for row in fresh["runs"][0]["rows"]] == [0, 2, 3]

@@ -434,8 +434,13 @@ def run(
     progress_bar: bool = True,
     threads: int = 1,
     command: str | None = None,
+    resume: bool = True,
 ) -> dict[str, Any]:
     """Train every variant with every seed, diagnose it along the way and write the JSON, report and plot.
+
+    With ``resume``, the runs already in ``out``'s JSON with the same settings (variant arguments
+    included) are kept and not trained again, so that an interrupted experiment, or one given more
+    seeds or variants later, trains only what is missing; a JSON of other settings is an error.
 
     :param dataset: dataset name, path or :class:`OfflineDataset`
     :param env_id: its environment (default: the dataset's ``env_id`` metadata)
@@ -450,6 +455,7 @@ def run(
     :param progress_bar: show a progress bar over all the training
     :param threads: torch threads
     :param command: the command line, recorded in the outputs
+    :param resume: reuse the matching runs of an earlier JSON in ``out`` (``False``: overwrite it)
     :return: the results (as written to the JSON)
     """
     from sb3_dcrl import DCRL_DFG
@@ -492,11 +498,15 @@ def run(
         "reference": evaluation.reference,
         "runs": [],
     }
-    total = len(variants) * len(seeds) * steps
-    with tqdm(total=total, desc="dff-diagnostics", disable=not progress_bar, unit="step") as bar:
+    done = _stored_runs(out, results["config"]) if resume else {}
+    todo = [(seed, variant) for seed in seeds for variant in variants if (variant, seed) not in done]
+    with tqdm(total=len(todo) * steps, desc="dff-diagnostics", disable=not progress_bar, unit="step") as bar:
         # Seed-major: a run cut short still holds every variant at its first seeds.
         for seed in seeds:
             for variant, kwargs in variants.items():
+                if (variant, seed) in done:
+                    results["runs"].append(done[(variant, seed)])
+                    continue
                 bar.set_postfix_str(f"{variant} seed {seed}")
                 model = DCRL_DFG("MlpPolicy", env, dataset=data, seed=seed, **kwargs)
                 callback = DiagnosticsCallback(every, constraint, evaluation, bar)
@@ -548,11 +558,11 @@ def _values(results: dict[str, Any], variant: str, metric: str, step: int) -> np
     return np.asarray(values, dtype=np.float64)
 
 
-def _cell(values: np.ndarray) -> str:
+def _cell(values: np.ndarray, digits: int = 3) -> str:
     values = values[np.isfinite(values)]
     if len(values) == 0:
         return "–"
-    return f"{values.mean():.3f} ± {values.std():.3f}"
+    return f"{values.mean():.{digits}f} ± {values.std():.{digits}f}"
 
 
 def _variants(results: dict[str, Any]) -> list[str]:
@@ -612,7 +622,8 @@ def report(results: dict[str, Any]) -> str:
     for variant in variants:
         n = len(_values(results, variant, "auroc_all", final))
         keys = ("id_score_le_0", "ood_score_gt_0", "spearman_perturbed", "n_policy_ood")
-        lines.append(f"| {variant} | {n} | " + " | ".join(_cell(_values(results, variant, k, final)) for k in keys) + " |")
+        cells = [_cell(_values(results, variant, k, final), 1 if k.startswith("n_") else 3) for k in keys]
+        lines.append(f"| {variant} | {n} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "**Curves** (mean ± std over seeds):",
@@ -679,6 +690,41 @@ def write_outputs(results: dict[str, Any], out: str | Path) -> dict[str, Path]:
     return paths
 
 
+#: settings that must match for :func:`run` to reuse the runs of an earlier JSON
+_RESUME_KEYS = (
+    "dataset",
+    "env_id",
+    "transitions",
+    "steps",
+    "every",
+    "n_states",
+    "pairs_per_state",
+    "pairs_seed",
+    "beta",
+    "epsilon",
+)
+
+
+def _stored_runs(out: Path, config: dict[str, Any]) -> dict[tuple[str, int], dict[str, Any]]:
+    """The runs of ``out``'s JSON that :func:`run` may reuse, by ``(variant, seed)``."""
+    path = out / "dff_diagnostics.json"
+    if not path.is_file():
+        return {}
+    stored = load_results(path)
+    differ = [k for k in _RESUME_KEYS if stored["config"].get(k) != config[k]]
+    if differ:
+        raise ValueError(
+            f"'{path}' holds results of other settings ({', '.join(differ)} differ): "
+            "choose another --out, or pass --fresh to overwrite them."
+        )
+    wanted = json.loads(json.dumps(config["variants"]))  # the JSON form, as stored
+    return {
+        (r["variant"], int(r["seed"])): r
+        for r in stored["runs"]
+        if r["variant"] in wanted and r["kwargs"] == wanted[r["variant"]] and int(r["seed"]) in config["seeds"]
+    }
+
+
 def load_results(path: str | Path) -> dict[str, Any]:
     """Read a ``dff_diagnostics.json`` back (``null`` metrics become ``nan``)."""
 
@@ -733,6 +779,7 @@ def cli(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--out", default="runs/dff_diagnostics", help="output folder")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--fresh", action="store_true", help="overwrite the results in --out instead of reusing its runs")
     parser.add_argument(
         "--report-only", action="store_true", help="rewrite the report and plot of --out from its JSON, train nothing"
     )
@@ -750,7 +797,16 @@ def cli(argv: Sequence[str] | None = None) -> None:
     except ValueError as error:
         raise SystemExit(str(error)) from None
     command = "python -m sb3_dcrl.benchmark dff-diagnostics " + " ".join(sys.argv[2:] if argv is None else argv)
-    results = run(
+    try:
+        results = _run_cli(args, variants, command.strip())
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
+    print(report(results))
+    print(f"written to {Path(args.out).resolve()}: dff_diagnostics.json, .md, .png")
+
+
+def _run_cli(args: argparse.Namespace, variants: dict[str, dict[str, Any]], command: str) -> dict[str, Any]:
+    return run(
         args.dataset,
         args.env,
         variants,
@@ -763,7 +819,6 @@ def cli(argv: Sequence[str] | None = None) -> None:
         args.out,
         progress_bar=not args.no_progress,
         threads=args.threads,
-        command=command.strip(),
+        command=command,
+        resume=not args.fresh,
     )
-    print(report(results))
-    print(f"written to {Path(args.out).resolve()}: dff_diagnostics.json, .md, .png")
