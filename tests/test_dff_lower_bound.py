@@ -113,3 +113,20 @@ def test_the_actor_options_train(pendulum_data, pendulum_env):
     assert model.lambda_ >= 1.0
     with pytest.raises(ValueError, match="lambda_dual"):
         DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, lambda_dual="other")
+
+
+def test_perturbed_lower_bound_states_get_exact_costs(pendulum_data, pendulum_env):
+    """With state noise the lower-bound pairs leave the dataset states; their costs come from a full exact search."""
+    model = DCRL_DFG(
+        "MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_noise=0.5, dff_lower_bound_state_noise=1.0, **SMALL
+    )
+    batch = model.batch_distances.next_batch(64)
+    assert batch.extra_observations is not None and batch.extra_distances is not None
+    obs = batch.extra_observations[0]
+    rung = np.arange(64) % len(LOWER_BOUND_LADDER)
+    assert th.equal(obs[rung == 0], batch.observations[th.as_tensor(rung == 0)])  # sigma = 0: the dataset state
+    assert not th.equal(obs[rung == 4], batch.observations[th.as_tensor(rung == 4)])
+    exact = brute_force_distances(model, obs.numpy(), batch.extra_actions[0].numpy())
+    np.testing.assert_allclose(batch.extra_distances[0, :, 0].numpy(), exact, rtol=1e-5, atol=1e-5)
+    model.learn(20)  # the DFF's lower bound takes the perturbed states
+    assert all(th.isfinite(p).all() for p in model.policy.parameters())

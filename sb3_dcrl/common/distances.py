@@ -47,6 +47,9 @@ class BatchDraw(NamedTuple):
     target_values: EnsembleValues | None = None
     #: further actions whose distance to the data is wanted at the batch's states, ``(k, B, action_dim)``
     extra_actions: th.Tensor | None = None
+    #: the states of :attr:`extra_actions` when they are not the batch's (e.g. perturbed), ``(k, B, obs_dim)``;
+    #: their searches are full ones (no candidate lists)
+    extra_observations: th.Tensor | None = None
 
 
 class TrainingBatch(NamedTuple):
@@ -81,6 +84,8 @@ class TrainingBatch(NamedTuple):
     extra_distances: th.Tensor | None = None
     #: :attr:`BatchDraw.extra_actions` themselves, ``(k, B, action_dim)``
     extra_actions: th.Tensor | None = None
+    #: :attr:`BatchDraw.extra_observations` (``None``: the batch's states)
+    extra_observations: th.Tensor | None = None
 
 
 def concat_batches(batches: Sequence[TrainingBatch]) -> TrainingBatch:
@@ -188,8 +193,13 @@ class BatchDistances:
                 raise ValueError("skip_dominated_next_queries needs the target values at s' in the draw.")
             searched, outside = self._undominated(draw.target_values.dff, inside, outside, next_query)
             next_query = CandidateQuery(*(part[searched] for part in next_query))
-        extra_query = None
-        if draw.extra_actions is not None:
+        extra_query: CandidateQuery | tuple[np.ndarray, np.ndarray] | None = None
+        if draw.extra_actions is not None and draw.extra_observations is not None:
+            extra_query = (
+                draw.extra_observations.flatten(0, 1).cpu().numpy(),
+                draw.extra_actions.flatten(0, 1).cpu().numpy(),
+            )
+        elif draw.extra_actions is not None:
             k = len(draw.extra_actions)
             extra_query = constraint.candidate_bounds(samples.indices.repeat(k), draw.extra_actions.flatten(0, 1))
         outside_query = (samples.next_observations[outside].cpu().numpy(), actions.dff_next[outside].cpu().numpy())
@@ -229,7 +239,7 @@ class BatchDistances:
         outside: np.ndarray,
         next_bounds: np.ndarray,
         searched: np.ndarray,
-        extra_query: CandidateQuery | None,
+        extra_query: CandidateQuery | tuple[np.ndarray, np.ndarray] | None,
     ) -> _Distances:
         """Exact ``d(s, pi(s))``, its nearest dataset index, ``d(s', a')`` and the extra distances; timed.
 
@@ -250,7 +260,11 @@ class BatchDistances:
         d_next[~inside & ~outside] = constraint.d_max
         if outside.any():
             d_next[outside] = constraint.query_scaled(*outside_query)[0]
-        d_extra = None if extra_query is None else th.as_tensor(constraint.refine(*extra_query)[0], device=self.device)
+        d_extra = None
+        if isinstance(extra_query, CandidateQuery):
+            d_extra = th.as_tensor(constraint.refine(*extra_query)[0], device=self.device)
+        elif extra_query is not None:  # states off the dataset: a full search
+            d_extra = th.as_tensor(constraint.query_scaled(*extra_query)[0], device=self.device)
         self.timing["compute"] += time.perf_counter() - start
         return (
             th.as_tensor(distances[:n_policy], device=self.device),
@@ -285,6 +299,7 @@ class BatchDistances:
             target_values=pending.draw.target_values,
             extra_distances=extra_distances,
             extra_actions=pending.draw.extra_actions,
+            extra_observations=pending.draw.extra_observations,
         )
 
 

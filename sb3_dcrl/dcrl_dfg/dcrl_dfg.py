@@ -55,6 +55,9 @@ class DCRL_DFG(DFFActorCritic):
         (the ablation table: docs/dcrl_dfg.md)
     :param dff_lower_bound_uniform: share of the batch states whose lower-bound action is drawn uniformly
         from the action box instead
+    :param dff_lower_bound_state_noise: largest noise scale of the lower-bound states, in units of the state
+        scale of the keys (the dataset's per-dimension std when states are normalised), on the same ladder as the
+        actions, searched exactly by a full search (0: the batch's dataset states)
     :param dff_term_normalized: divide the actor's DFF term by ``mean|max_j F_j|`` (at least epsilon, no
         gradient), as TD3+BC divides its Q term by ``mean|Q|``
     :param cost_action_weight: weight of the exact immediate cost ``relu(h(s, pi(s)))`` in the actor loss,
@@ -69,6 +72,7 @@ class DCRL_DFG(DFFActorCritic):
     # Class-level defaults: a model saved before these options existed loads and trains as it did.
     dff_lower_bound_noise = 0.0
     dff_lower_bound_uniform = 0.0
+    dff_lower_bound_state_noise = 0.0
     dff_term_normalized = False
     cost_action_weight = 0.0
     lambda_dual = "dff"
@@ -83,6 +87,7 @@ class DCRL_DFG(DFFActorCritic):
         skip_dominated_next_queries: bool = False,
         dff_lower_bound_noise: float = 0.0,
         dff_lower_bound_uniform: float = 0.0,
+        dff_lower_bound_state_noise: float = 0.0,
         dff_term_normalized: bool = False,
         cost_action_weight: float = 0.0,
         lambda_dual: str = "dff",
@@ -92,10 +97,10 @@ class DCRL_DFG(DFFActorCritic):
     ) -> None:
         if nn_action_weight < 0:
             raise ValueError(f"nn_action_weight must be >= 0, got {nn_action_weight}.")
-        if dff_lower_bound_noise < 0 or not 0.0 <= dff_lower_bound_uniform <= 1.0:
+        if dff_lower_bound_noise < 0 or dff_lower_bound_state_noise < 0 or not 0.0 <= dff_lower_bound_uniform <= 1.0:
             raise ValueError(
-                f"dff_lower_bound_noise must be >= 0 and dff_lower_bound_uniform in [0, 1], got "
-                f"{dff_lower_bound_noise} and {dff_lower_bound_uniform}."
+                "dff_lower_bound_noise and dff_lower_bound_state_noise must be >= 0 and dff_lower_bound_uniform in "
+                f"[0, 1], got {dff_lower_bound_noise}, {dff_lower_bound_state_noise} and {dff_lower_bound_uniform}."
             )
         self.nn_action_weight = nn_action_weight
         self.skip_dominated_next_queries = skip_dominated_next_queries
@@ -106,6 +111,7 @@ class DCRL_DFG(DFFActorCritic):
             )
         self.dff_lower_bound_noise = dff_lower_bound_noise
         self.dff_lower_bound_uniform = dff_lower_bound_uniform
+        self.dff_lower_bound_state_noise = dff_lower_bound_state_noise
         self.dff_term_normalized = dff_term_normalized
         self.cost_action_weight = cost_action_weight
         self.lambda_dual = lambda_dual
@@ -128,20 +134,35 @@ class DCRL_DFG(DFFActorCritic):
         searched with the batch's)."""
         draw = super()._draw(batch_size, with_target_values)
         if self.dff_lower_bound_noise == 0.0 and self.dff_lower_bound_uniform == 0.0:
-            return draw
-        return draw._replace(extra_actions=self._lower_bound_actions(draw.actions.policy)[None])
+            if self.dff_lower_bound_state_noise == 0.0:
+                return draw
+        draw = draw._replace(extra_actions=self._lower_bound_actions(draw.actions.policy)[None])
+        if self.dff_lower_bound_state_noise > 0.0:
+            draw = draw._replace(extra_observations=self._lower_bound_states(draw.samples.observations)[None])
+        return draw
+
+    def _ladder(self, n: int, scale: float, device: th.device) -> th.Tensor:
+        """The noise scale of each of ``n`` rows, cycling over ``scale * LOWER_BOUND_LADDER``, ``(n, 1)``."""
+        ladder = th.tensor(LOWER_BOUND_LADDER, device=device) * scale
+        return ladder[th.arange(n, device=device) % len(ladder)][:, None]
 
     def _lower_bound_actions(self, policy_actions: th.Tensor) -> th.Tensor:
         """``pi(s) + sigma_i * xi`` with ``sigma_i`` cycling over the noise ladder, the last rows uniform."""
         n, dim = policy_actions.shape
         with th.no_grad():
-            ladder = th.tensor(LOWER_BOUND_LADDER, device=policy_actions.device) * self.dff_lower_bound_noise
-            sigma = ladder[th.arange(n, device=policy_actions.device) % len(ladder)][:, None]
+            sigma = self._ladder(n, self.dff_lower_bound_noise, policy_actions.device)
             actions = (policy_actions + sigma * th.randn_like(policy_actions)).clamp_(-1.0, 1.0)
             n_uniform = round(self.dff_lower_bound_uniform * n)
             if n_uniform:
                 actions[n - n_uniform :] = th.rand(n_uniform, dim, device=actions.device) * 2.0 - 1.0
         return actions
+
+    def _lower_bound_states(self, observations: th.Tensor) -> th.Tensor:
+        """``s + sigma_i * std * xi``, ``sigma_i`` on the ladder of :meth:`_lower_bound_actions` (same rows)."""
+        std = th.as_tensor(self.constraint.obs_std, dtype=observations.dtype, device=observations.device)
+        sigma = self._ladder(len(observations), self.dff_lower_bound_state_noise, observations.device)
+        with th.no_grad():
+            return observations + sigma * std * th.randn_like(observations)
 
     def _train_step(self, batch_size: int) -> None:
         # Sample a batch with pi(s), the TD3 target actions and their exact distances to the data
@@ -162,13 +183,15 @@ class DCRL_DFG(DFFActorCritic):
             )
             policy_cost = cost(batch.policy_distances)
             # The lower bound F >= h at pi(s), or at the sampled actions around it, each with its exact cost.
-            bound_actions, bound_cost = batch.policy_actions, policy_cost
+            bound_obs, bound_actions, bound_cost = batch.observations, batch.policy_actions, policy_cost
             if batch.extra_actions is not None and batch.extra_distances is not None:
                 bound_actions, bound_cost = batch.extra_actions[0], cost(batch.extra_distances[0])
+            if batch.extra_observations is not None:
+                bound_obs = batch.extra_observations[0]
 
         # Critic and DFF update: the fused ensemble at the dataset pairs, its DFFs at the lower-bound pairs.
         data_values = self.critic.values(batch.observations, batch.actions)
-        bound_f = self.critic.dff(batch.observations, bound_actions)
+        bound_f = self.critic.dff(bound_obs, bound_actions)
         critic_loss = F.mse_loss(data_values.q, target_q.expand_as(data_values.q)) * self.critic.n_critics
         f_loss, f_regression = dff_loss(data_values.dff, target_f, bound_f, bound_cost, self.dff_lower_bound_coef)
         self.critic.optimizer.zero_grad()
