@@ -45,6 +45,15 @@ def config_for(path: Path, algorithms: list[str], **overrides) -> bs.ScoresConfi
         "variants": {
             "dfg_sync": {"class": "DCRL_DFG", "kwargs": {"prefetch": False}},
             "dfg_prefetch": {"class": "DCRL_DFG", "kwargs": {"prefetch": True}},
+            "dfi_sync": {
+                "class": "DCRL_DFI",
+                "kwargs": {
+                    "prefetch": False,
+                    "rollout_freq": 5,
+                    "rollout_batch_size": 50,
+                    "dynamics_fit_kwargs": {"max_epochs": 1},
+                },
+            },
         },
     }
     values.update(overrides)
@@ -93,7 +102,7 @@ def stop_at_second_evaluation(monkeypatch):
     monkeypatch.setattr(grid.peers, "evaluate_returns", evaluate)
 
 
-@pytest.mark.parametrize("algo", ["dfg_sync", "bc"])
+@pytest.mark.parametrize("algo", ["dfg_sync", "dfi_sync", "bc"])
 def test_a_stopped_run_resumes_to_the_same_networks_and_evaluations(toycar_file, tmp_path, monkeypatch, algo):
     config = config_for(toycar_file, [algo])
     whole, parts = tmp_path / "whole", tmp_path / "parts"

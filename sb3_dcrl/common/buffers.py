@@ -206,6 +206,25 @@ class ModelRolloutBuffer:
         self.pos = 0
         self.full = False
 
+    def state_dict(self) -> dict[str, Any]:
+        """The stored transitions and the write position (tensors and numbers only), for a checkpoint."""
+        n = self.size()
+        columns = {"observations": self.observations, "actions": self.actions, "rewards": self.rewards}
+        columns.update({"next_observations": self.next_observations, "dones": self.dones})
+        columns.update({f"extra_{name}": values for name, values in self.extras.items()})
+        return {"pos": self.pos, "full": self.full, "columns": {k: v[:n].clone() for k, v in columns.items()}}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned (into a buffer of the same capacity and fields)."""
+        targets = {"observations": self.observations, "actions": self.actions, "rewards": self.rewards}
+        targets.update({"next_observations": self.next_observations, "dones": self.dones})
+        targets.update({f"extra_{name}": values for name, values in self.extras.items()})
+        if set(state["columns"]) != set(targets):
+            raise ValueError(f"buffer state has columns {sorted(state['columns'])}, this buffer {sorted(targets)}.")
+        for name, values in state["columns"].items():
+            targets[name][: len(values)] = values.to(targets[name].device)
+        self.pos, self.full = int(state["pos"]), bool(state["full"])
+
     def add(
         self,
         obs: np.ndarray | th.Tensor,

@@ -195,6 +195,15 @@ class DCRL_DFI(DFFActorCritic):
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "model_buffer", "_dynamics_arg"]
 
+    def _checkpoint_state(self) -> dict[str, Any]:
+        """The model rollouts so far: a resumed run samples the same model transitions."""
+        assert self.model_buffer is not None
+        return {"model_buffer": self.model_buffer.state_dict()}
+
+    def _load_checkpoint_state(self, state: dict[str, Any]) -> None:
+        assert self.model_buffer is not None
+        self.model_buffer.load_state_dict(state["model_buffer"])
+
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, tensors = super()._get_torch_save_params()
         return [*state_dicts, "dynamics_model"], tensors
