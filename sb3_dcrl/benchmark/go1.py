@@ -27,22 +27,12 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.logger import configure
 
+from sb3_dcrl.benchmark import ZOO_DCRL_DFG_HYPERPARAMS
 from sb3_dcrl.datasets.offline import OfflineDataset
 from sb3_dcrl.datasets.registry import load_dataset
 
 #: DCRL_DFG arguments of the ``Go1-v0`` entry of ``hyperparams/dcrl_dfg.yml`` (a test checks they agree).
-GO1_HYPERPARAMS: dict[str, Any] = {
-    "learning_rate": 3e-4,
-    "batch_size": 256,
-    "gamma": 0.99,
-    "tau": 0.005,
-    "alpha": 2.5,
-    "beta": 0.5,
-    "epsilon_percentile": 90.0,
-    "lambda_init": 1.0,
-    "lambda_lr": 0.0,
-    "policy_kwargs": {"net_arch": [256, 256]},
-}
+GO1_HYPERPARAMS: dict[str, Any] = {**ZOO_DCRL_DFG_HYPERPARAMS, "beta": 0.5}
 #: The trained methods: name -> DCRL_DFG arguments over :data:`GO1_HYPERPARAMS`.
 METHODS: dict[str, dict[str, Any]] = {
     "DCRL_DFG": {},

@@ -33,6 +33,16 @@ EVALUATIONS_FILE = "evaluations.jsonl"
 #: File written when a run has finished; its presence is what makes a run "done" on resume.
 RESULT_FILE = "result.json"
 
+#: The settings d3rlpy's TD3+BC and PRDC scripts share (PRDC is TD3+BC's loop with a dataset constraint).
+TD3_STYLE_KWARGS: dict[str, Any] = {
+    "actor_learning_rate": 3e-4,
+    "critic_learning_rate": 3e-4,
+    "batch_size": 256,
+    "target_smoothing_sigma": 0.2,
+    "target_smoothing_clip": 0.5,
+    "alpha": 2.5,
+    "update_actor_interval": 2,
+}
 #: d3rlpy hyperparameters of each peer: the values of d3rlpy's ``reproductions/offline/<script>``
 #: (d3rlpy 2.x), with the script named in ``source``. ``encoders`` maps a config field to the
 #: hidden units of a ``VectorEncoderFactory``; ``scalers`` names the preprocessing the script uses.
@@ -41,30 +51,14 @@ PEER_ALGORITHMS: dict[str, dict[str, Any]] = {
         "label": "TD3+BC (d3rlpy)",
         "config": "TD3PlusBCConfig",
         "source": "reproductions/offline/td3_plus_bc.py",
-        "kwargs": {
-            "actor_learning_rate": 3e-4,
-            "critic_learning_rate": 3e-4,
-            "batch_size": 256,
-            "target_smoothing_sigma": 0.2,
-            "target_smoothing_clip": 0.5,
-            "alpha": 2.5,
-            "update_actor_interval": 2,
-        },
+        "kwargs": dict(TD3_STYLE_KWARGS),
         "scalers": {"observation_scaler": "standard"},
     },
     "prdc": {
         "label": "PRDC (d3rlpy)",
         "config": "PRDCConfig",
         "source": "reproductions/offline/prdc.py",
-        "kwargs": {
-            "actor_learning_rate": 3e-4,
-            "critic_learning_rate": 3e-4,
-            "batch_size": 256,
-            "target_smoothing_sigma": 0.2,
-            "target_smoothing_clip": 0.5,
-            "alpha": 2.5,
-            "update_actor_interval": 2,
-        },
+        "kwargs": dict(TD3_STYLE_KWARGS),
         "scalers": {"observation_scaler": "standard"},
     },
     "iql": {

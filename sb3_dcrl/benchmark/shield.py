@@ -29,19 +29,10 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 
+from sb3_dcrl.benchmark import ZOO_DCRL_DFG_HYPERPARAMS
+
 #: DCRL_DFG arguments of the ``ToyCarTracking-v0`` entry of ``hyperparams/dcrl_dfg.yml``
-TOYCAR_HYPERPARAMS: dict[str, Any] = {
-    "learning_rate": 3e-4,
-    "batch_size": 256,
-    "gamma": 0.99,
-    "tau": 0.005,
-    "alpha": 2.5,
-    "beta": 2.0,
-    "epsilon_percentile": 90.0,
-    "lambda_init": 1.0,
-    "lambda_lr": 0.0,
-    "policy_kwargs": {"net_arch": [256, 256]},
-}
+TOYCAR_HYPERPARAMS: dict[str, Any] = {**ZOO_DCRL_DFG_HYPERPARAMS, "beta": 2.0}
 #: method -> arguments over the task's DCRL_DFG hyperparameters (``BC`` is behaviour cloning)
 METHODS: dict[str, dict[str, Any]] = {
     "DCRL_DFG": {},
