@@ -27,7 +27,7 @@ is measured on the same labels. Only the models' public API is used (constructor
 
     python -m sb3_dcrl.benchmark dff-diagnostics --steps 10000 --every 1000 --out runs/dff_diag/toycar
     python -m sb3_dcrl.benchmark dff-diagnostics --dataset hopper-medium-v5.hdf5 --env Hopper-v5 \\
-        --variant lbnoise:dff_lower_bound_actions=noise
+        --variant dual:lambda_lr=0.01
 """
 
 from __future__ import annotations
@@ -768,7 +768,7 @@ def cli(argv: Sequence[str] | None = None) -> None:
         action="append",
         default=[],
         metavar="NAME:KEY=VALUE,...",
-        help="an extra variant with DCRL_DFG arguments, e.g. lbnoise:dff_lower_bound_actions=noise (repeatable)",
+        help="an extra variant with DCRL_DFG arguments, e.g. dual:lambda_lr=0.01,lambda_max=10 (repeatable)",
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--steps", type=int, default=10_000, help="gradient steps of each run")
