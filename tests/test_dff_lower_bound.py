@@ -32,7 +32,9 @@ def test_the_lower_bound_actions_follow_the_noise_ladder_and_the_uniform_share(p
     for rung, fraction in enumerate(LOWER_BOUND_LADDER[1:-1], start=1):
         assert (actions[rung::n_ladder] - 0.1).std().item() == pytest.approx(0.8 * fraction, rel=0.2)
     assert actions.abs().max() <= 1.0
-    uniform = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_uniform=0.25, **SMALL)
+    uniform = DCRL_DFG(
+        "MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_noise=0.0, dff_lower_bound_uniform=0.25, **SMALL
+    )
     drawn = uniform._lower_bound_actions(policy)
     assert th.equal(drawn[:750], policy[:750])  # no noise asked: pi(s)
     assert drawn[750:].std().item() == pytest.approx(2.0 / np.sqrt(12.0), rel=0.15) and drawn[750:].abs().max() <= 1.0
@@ -41,7 +43,13 @@ def test_the_lower_bound_actions_follow_the_noise_ladder_and_the_uniform_share(p
 def test_the_lower_bound_costs_are_exact_and_enter_the_loss(pendulum_data, pendulum_env):
     """Each step's lower-bound pairs get their exact cost (brute force), and the DFF loss uses them, not pi(s)."""
     model = DCRL_DFG(
-        "MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_noise=1.0, dff_lower_bound_uniform=0.25, **SMALL
+        "MlpPolicy",
+        pendulum_env,
+        dataset=pendulum_data,
+        dff_lower_bound_noise=1.0,
+        dff_lower_bound_uniform=0.25,
+        dff_lower_bound_state_noise=0.0,
+        **SMALL,
     )
     batch = model.batch_distances.next_batch(64)
     assert batch.extra_actions is not None and batch.extra_distances is not None

@@ -20,7 +20,16 @@ SMALL = {"policy_kwargs": {"net_arch": [32, 32]}, "batch_size": 64, "seed": 0}
 
 @pytest.fixture()
 def model(pendulum_data, pendulum_env) -> DCRL_DFG:
-    return DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, prefetch=False, **SMALL)
+    # The lower bound at pi(s) only: these tests give the draws their extra actions themselves.
+    return DCRL_DFG(
+        "MlpPolicy",
+        pendulum_env,
+        dataset=pendulum_data,
+        prefetch=False,
+        dff_lower_bound_noise=0.0,
+        dff_lower_bound_state_noise=0.0,
+        **SMALL,
+    )
 
 
 def test_batch_distances_are_exact(model: DCRL_DFG) -> None:

@@ -51,8 +51,8 @@ class DCRL_DFG(DFFActorCritic):
         networks one update earlier). Off by default (measured: docs/benchmarks.md)
     :param dff_lower_bound_noise: largest noise scale ``sigma`` of the actions where the lower bound
         ``F(s, a) >= h(s, a)`` is enforced: batch state ``i`` takes ``pi(s) + sigma_i * xi`` (clipped to the box),
-        ``sigma_i`` cycling over ``sigma * (0, 1/8, 1/4, 1/2, 1)``, with its exact cost. 0: at ``pi(s)`` only
-        (the ablation table: docs/dcrl_dfg.md)
+        ``sigma_i`` cycling over ``sigma * (0, 1/8, 1/4, 1/2, 1)``, with its exact cost. 0 (and no state
+        noise): at ``pi(s)`` only, the method as first written (the ablation table: docs/dcrl_dfg.md)
     :param dff_lower_bound_uniform: share of the batch states whose lower-bound action is drawn uniformly
         from the action box instead
     :param dff_lower_bound_state_noise: largest noise scale of the lower-bound states, in units of the state
@@ -85,9 +85,9 @@ class DCRL_DFG(DFFActorCritic):
         dataset: DatasetSpec | None = None,
         nn_action_weight: float = 0.0,
         skip_dominated_next_queries: bool = False,
-        dff_lower_bound_noise: float = 0.0,
+        dff_lower_bound_noise: float = 1.0,
         dff_lower_bound_uniform: float = 0.0,
-        dff_lower_bound_state_noise: float = 0.0,
+        dff_lower_bound_state_noise: float = 1.0,
         dff_term_normalized: bool = False,
         cost_action_weight: float = 0.0,
         lambda_dual: str = "dff",
