@@ -41,7 +41,12 @@ def generator_states(model: OfflineAlgorithm) -> dict[str, Any]:
     assert model.replay_buffer is not None
     return {
         "torch": th.get_rng_state(),
-        "numpy": {"keys": th.as_tensor(np.asarray(keys, dtype=np.int64)), "pos": pos, "has_gauss": has_gauss, "cached": cached},
+        "numpy": {
+            "keys": th.as_tensor(np.asarray(keys, dtype=np.int64)),
+            "pos": pos,
+            "has_gauss": has_gauss,
+            "cached": cached,
+        },
         "python": {"version": version, "state": list(python_state), "gauss": gauss},
         "sampler": model.replay_buffer.generator_state(),
         "extra": model._checkpoint_state(),
