@@ -282,3 +282,30 @@ def test_a_run_that_another_process_trains_is_skipped(tmp_path):
         other.wait()
     assert bs.claim_run(folder) is None  # its process is gone: the stale lock is taken over
     bs.release_run(folder)
+
+
+def test_every_packaged_configuration_loads_and_the_100k_grid_is_as_specified():
+    names = sorted(p.stem.removeprefix("scores-") for p in bs.CONFIG_DIR.glob("scores-*.json"))
+    assert {"quick", "screen", "cpu-100k", "toycar-screen", "cpu", "gpu"} <= set(names)
+    for name in names:
+        bs.load_config(name)
+    grid = bs.load_config("cpu-100k")
+    assert (grid.steps, grid.eval_every, grid.eval_episodes, grid.final_evaluations) == (100_000, 5000, 10, 3)
+    assert grid.datasets[:4] == ["hopper-medium-v5", "hopper-medium-replay-v5", "halfcheetah-medium-v5", "walker2d-medium-v5"]
+    assert set(grid.algorithms) == {"dcrl_dfg", "dcrl_dfi", "prdc_ablation", "bc", "td3_plus_bc", "iql", "prdc"}
+    assert len(grid.seeds) >= 2 and grid.notes
+    screen = bs.load_config("toycar-screen")
+    assert set(screen.variants) <= set(screen.algorithms)
+
+
+def test_variants_are_checked_and_labelled():
+    with pytest.raises(ValueError, match="new name"):
+        bs.ScoresConfig("x", ["d"], ["bc"], [0], 10, 5, 1, 1, variants={"bc": {"class": "DCRL_DFG"}})
+    with pytest.raises(ValueError, match="class"):
+        bs.ScoresConfig("x", ["d"], ["v"], [0], 10, 5, 1, 1, variants={"v": {"class": "SAC"}})
+    config = bs.ScoresConfig(
+        "x", ["d"], ["v"], [0], 10, 5, 1, 1, variants={"v": {"class": "DCRL_DFG", "kwargs": {"beta": 1.0}}}
+    )
+    assert bs.algorithm_label("v", config) == "v"
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        bs.ScoresConfig("x", ["d"], ["bc"], [0], 10, 5, 1, 1, checkpoint_every=3)
