@@ -10,7 +10,6 @@ from sb3_dcrl.benchmark import scores as bs
 from sb3_dcrl.datasets.loaders import save_npz
 from sb3_dcrl.envs import toy_car
 
-ray = pytest.importorskip("ray", reason='the Ray launcher is optional: pip install "sb3-dcrl[cluster]"')
 
 
 def scores_without_times(path):
@@ -20,6 +19,8 @@ def scores_without_times(path):
 
 @pytest.mark.slow
 def test_ray_launcher_gives_the_local_report(tmp_path):
+    # Inside the test: a slow test, deselected by default, so a set-up without Ray skips nothing.
+    ray = pytest.importorskip("ray", reason='the Ray launcher is optional: pip install "sb3-dcrl[cluster]"')
     data = tmp_path / "toycar-ray.npz"
     save_npz(toy_car.generate_dataset(1500, positive_fraction=0.5, seed=0), data)
     config = bs.ScoresConfig(
