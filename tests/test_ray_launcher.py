@@ -11,7 +11,6 @@ from sb3_dcrl.datasets.loaders import save_npz
 from sb3_dcrl.envs import toy_car
 
 
-
 def scores_without_times(path):
     with path.open() as f:
         return [{k: v for k, v in row.items() if "second" not in k} for row in csv.DictReader(f)]
