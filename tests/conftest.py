@@ -37,3 +37,18 @@ def pendulum_data() -> OfflineDataset:
 @pytest.fixture()
 def pendulum_env() -> gym.Env:
     return gym.make("Pendulum-v1", max_episode_steps=100)
+
+
+def run_doc_blocks(page: str, n_blocks: int) -> dict:
+    """Run the ``python`` code blocks of ``docs/<page>`` in order, in one namespace (run it in a temporary
+    folder); checks the page has ``n_blocks`` of them and returns the namespace."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "docs" / page).read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert len(blocks) == n_blocks
+    namespace: dict = {}
+    for block in blocks:
+        exec(compile(block, f"docs/{page}", "exec"), namespace)
+    return namespace

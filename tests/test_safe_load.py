@@ -249,13 +249,8 @@ def test_safe_load_of_dcrl_dfi(tmp_path, pendulum_data) -> None:
 @pytest.mark.slow
 def test_docs_examples_run(tmp_path, monkeypatch) -> None:
     """The Python blocks of docs/save_load.md, in order, in one namespace."""
-    import re
+    from conftest import run_doc_blocks
 
-    text = (Path(__file__).parents[1] / "docs" / "save_load.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
-    assert len(blocks) == 2
     monkeypatch.chdir(tmp_path)
-    namespace: dict = {}
-    for block in blocks:
-        exec(compile(block, "docs/save_load.md", "exec"), namespace)
+    namespace = run_doc_blocks("save_load.md", 2)
     assert isinstance(namespace["model"], DCRL_DFG)

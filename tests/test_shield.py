@@ -207,15 +207,9 @@ def test_benchmark_experiment_writes_its_table(tmp_path) -> None:
 @pytest.mark.slow
 def test_docs_examples_run(tmp_path, monkeypatch) -> None:
     """The Python blocks of docs/shield.md, in order, in one namespace (the second uses the first's model)."""
-    import re
-    from pathlib import Path
+    from conftest import run_doc_blocks
 
-    text = (Path(__file__).parents[1] / "docs" / "shield.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
-    assert len(blocks) == 2
     monkeypatch.chdir(tmp_path)
-    namespace: dict = {}
-    for block in blocks:
-        exec(compile(block, "docs/shield.md", "exec"), namespace)
+    namespace = run_doc_blocks("shield.md", 2)
     assert namespace["shield"].verdict == "dff"
     assert (tmp_path / "dcrl_toycar.zip").exists()
