@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Run (or resume) the cpu-100k scores grid in the background-friendly way: one torch thread, no report.
+# Every run resumes from its last checkpoint, so call it again after any stop. Extra arguments pass on,
+# e.g. two processes side by side:
+#   DATA=~/data OUT=~/scores-100k PEER_PYTHON=~/venv-peers/bin/python nohup bash scripts/run_scores_grid.sh --algorithms bc td3_plus_bc iql prdc &
+#   DATA=~/data OUT=~/scores-100k nohup bash scripts/run_scores_grid.sh --algorithms dcrl_dfg prdc_ablation dcrl_dfi &
+# then the report: python -m sb3_dcrl.benchmark scores --config cpu-100k --out "$OUT" --report-only --docs docs
+set -u
+export OMP_NUM_THREADS=1 SB3_DCRL_DATA="${DATA:-$HOME/.sb3_dcrl/datasets}"
+[ -n "${PEER_PYTHON:-}" ] && export SB3_DCRL_PEER_PYTHON="$PEER_PYTHON"
+exec python -m sb3_dcrl.benchmark scores --config cpu-100k --out "${OUT:?set OUT to the results folder}" --no-progress --no-report "$@"
