@@ -216,6 +216,31 @@ def test_optimize_two_trials(tmp_path: Path) -> None:
         assert evaluations["timesteps"].tolist() == [100]
 
 
+@pytest.mark.slow
+def test_two_tuning_workers_share_one_study(tmp_path: Path) -> None:
+    """rl-zoo3's distributed tuning: two worker processes on one study in a journal file (docs/rl_zoo.md)."""
+    optuna = pytest.importorskip("optuna")
+    journal, study = tmp_path / "study.log", "dcrl-toycar"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), MPLBACKEND="Agg")
+    env["OMP_NUM_THREADS"] = "1"
+    workers = []
+    for worker in (0, 1):
+        args = train_args(tmp_path / f"logs{worker}", "-n", "100", "--eval-episodes", "1", "-optimize", "--n-trials", "1")
+        args += ["--n-jobs", "1", "--sampler", "random", "--pruner", "none", "--n-evaluations", "1", "--no-optim-plots"]
+        # Each worker its own --seed: with one seed both samplers draw the same parameters.
+        args += ["--storage", str(journal), "--study-name", study, "--seed", str(worker), *FAST]
+        workers.append(
+            subprocess.Popen([sys.executable, *args], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        )
+    for process in workers:
+        output = process.communicate(timeout=600)[0].decode()
+        assert process.returncode == 0, output[-3000:]
+    storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(journal)))
+    trials = optuna.load_study(study_name=study, storage=storage).trials
+    assert len(trials) == 2 and all(t.state == optuna.trial.TrialState.COMPLETE for t in trials)
+    assert trials[0].params["beta"] != trials[1].params["beta"]  # two workers, two samples
+
+
 def _train_in_process(monkeypatch: pytest.MonkeyPatch, log_folder: Path, env_id: str, *extra: str) -> None:
     from zoo_plugins.train import main
 
