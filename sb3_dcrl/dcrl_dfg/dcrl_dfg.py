@@ -102,13 +102,13 @@ class DCRL_DFG(DFFActorCritic):
                 "dff_lower_bound_noise and dff_lower_bound_state_noise must be >= 0 and dff_lower_bound_uniform in "
                 f"[0, 1], got {dff_lower_bound_noise}, {dff_lower_bound_state_noise} and {dff_lower_bound_uniform}."
             )
-        self.nn_action_weight = nn_action_weight
-        self.skip_dominated_next_queries = skip_dominated_next_queries
         if cost_action_weight < 0 or lambda_dual not in ("dff", "ood_rate"):
             raise ValueError(
                 f"cost_action_weight must be >= 0 and lambda_dual 'dff' or 'ood_rate', got {cost_action_weight}, "
                 f"{lambda_dual!r}."
             )
+        self.nn_action_weight = nn_action_weight
+        self.skip_dominated_next_queries = skip_dominated_next_queries
         self.dff_lower_bound_noise = dff_lower_bound_noise
         self.dff_lower_bound_uniform = dff_lower_bound_uniform
         self.dff_lower_bound_state_noise = dff_lower_bound_state_noise
@@ -130,12 +130,11 @@ class DCRL_DFG(DFFActorCritic):
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     def _draw(self, batch_size: int, with_target_values: bool) -> BatchDraw:
-        """The base's batch, plus the lower-bound actions when they are sampled (their exact distances are
+        """The base's batch, plus the sampled lower-bound actions and states, if any (their exact distances are
         searched with the batch's)."""
         draw = super()._draw(batch_size, with_target_values)
-        if self.dff_lower_bound_noise == 0.0 and self.dff_lower_bound_uniform == 0.0:
-            if self.dff_lower_bound_state_noise == 0.0:
-                return draw
+        if max(self.dff_lower_bound_noise, self.dff_lower_bound_uniform, self.dff_lower_bound_state_noise) == 0.0:
+            return draw  # the lower bound at pi(s), whose distance the batch has
         draw = draw._replace(extra_actions=self._lower_bound_actions(draw.actions.policy)[None])
         if self.dff_lower_bound_state_noise > 0.0:
             draw = draw._replace(extra_observations=self._lower_bound_states(draw.samples.observations)[None])
