@@ -42,6 +42,18 @@ def test_learn_save_load_round_trip(tmp_path, pendulum_data, pendulum_env) -> No
     assert loaded.num_timesteps == 70
 
 
+def test_load_attaches_a_dataset_given_by_path(tmp_path, pendulum_data, pendulum_env) -> None:
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
+    model.save(tmp_path / "dfg")
+    save_hdf5(pendulum_data, tmp_path / "data.hdf5")
+    # dataset= takes what the constructor takes, here a path, as a user would pass it.
+    loaded = DCRL_DFG.load(tmp_path / "dfg", env=pendulum_env, dataset=str(tmp_path / "data.hdf5"))
+    assert isinstance(loaded.dataset, OfflineDataset) and len(loaded.dataset) == len(pendulum_data)
+    obs, actions = pendulum_data.observations[:5], pendulum_data.actions[:5]
+    np.testing.assert_array_equal(loaded.constraint.distance(obs, actions), model.constraint.distance(obs, actions))
+    loaded.learn(10, reset_num_timesteps=False)
+
+
 def test_observation_normalisation_is_inside_the_policy(pendulum_data, pendulum_env) -> None:
     model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **SMALL)
     extractor = model.actor.features_extractor

@@ -378,12 +378,15 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         raises :class:`~sb3_dcrl.common.save_util.UnsafeLoadError` for a file it cannot rebuild that way.
 
         :param safe: never unpickle (see above); the other arguments are SB3's
+        :param kwargs: attributes to set on the loaded model, as in SB3; ``dataset=`` takes what the constructor
+            takes (an ``OfflineDataset``, a path or a registered name) and attaches it (:meth:`set_dataset`)
         """
+        dataset = kwargs.pop("dataset", None)
         if safe:
             from sb3_dcrl.common.save_util import safe_custom_objects
 
             custom_objects = safe_custom_objects(cls, path, env=env, custom_objects=custom_objects)  # type: ignore[arg-type]
-        return super().load(  # type: ignore[return-value]
+        model = super().load(
             path,
             env=env,
             device=device,
@@ -392,3 +395,6 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             force_reset=force_reset,
             **kwargs,
         )
+        if dataset is not None:
+            model.set_dataset(dataset)
+        return model  # type: ignore[return-value]
