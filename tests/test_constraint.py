@@ -201,6 +201,29 @@ def test_candidate_bounds_at_off_dataset_states_are_exact(neighbours: int) -> No
     np.testing.assert_allclose(all_dist[np.arange(200), nearest], expected, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("search", ["kdtree", "brute"])
+def test_refine_with_a_clip_is_exact_below_it_and_reports_the_clip_above(search: str) -> None:
+    """refine(clip=c) gives min(d, c) exactly: near pairs keep their distance and nearest key, far ones get c."""
+    data = trajectory_dataset()
+    constraint = DatasetConstraint(data, candidate_neighbours=8, search=search)
+    rng = np.random.default_rng(6)
+    idx = rng.integers(0, len(data), 300)
+    # Shifts from none to far off the data, so that both sides of the clip are exercised.
+    shift = rng.normal(0, 1, (300, data.obs_dim)) * np.repeat([0.0, 0.05, 0.5, 3.0], 75)[:, None]
+    obs = (data.observations[idx] + shift * data.observations.std(0)).astype(np.float32)
+    actions = rng.uniform(-1, 1, (300, 2)).astype(np.float32)
+    query = constraint.candidate_bounds(th.as_tensor(idx), th.as_tensor(actions), obs=th.as_tensor(obs))
+    clip = constraint.d_max
+    dist, nearest = constraint.refine(*query, clip=clip)
+    expected, all_dist = brute_force(constraint, data, obs, actions)
+    assert (expected > clip).sum() > 20 and (expected < clip).sum() > 20
+    np.testing.assert_allclose(dist, np.minimum(expected, clip), rtol=1e-5, atol=1e-5)
+    near = expected < clip * (1 - 1e-4)
+    np.testing.assert_allclose(all_dist[np.arange(300), nearest][near], expected[near], rtol=1e-5, atol=1e-5)
+    cost = constraint.cost_from_distance
+    np.testing.assert_allclose(cost(dist), cost(expected.astype(np.float32)), atol=1e-5)
+
+
 def test_default_d_max_exceeds_epsilon_and_a_vacuous_clip_is_refused() -> None:
     data = trajectory_dataset(n=500, duplicates=10)
     constraint = DatasetConstraint(data, epsilon=10.0)

@@ -54,7 +54,7 @@ def test_the_lower_bound_costs_are_exact_and_enter_the_loss(pendulum_data, pendu
     batch = model.batch_distances.next_batch(64)
     assert batch.extra_actions is not None and batch.extra_distances is not None
     obs, actions = batch.observations.numpy(), batch.extra_actions[0].numpy()
-    exact = brute_force_distances(model, obs, actions)
+    exact = np.minimum(brute_force_distances(model, obs, actions), model.constraint.d_max)  # clipped at d_max
     np.testing.assert_allclose(batch.extra_distances[0, :, 0].numpy(), exact, rtol=1e-5, atol=1e-5)
     assert not th.equal(batch.extra_actions[0], batch.policy_actions)  # noise and uniform rows differ from pi(s)
     # The loss the step computes, by hand: relu(h - F)^2 at the sampled pairs, averaged, times the twins.
@@ -124,7 +124,8 @@ def test_the_actor_options_train(pendulum_data, pendulum_env):
 
 
 def test_perturbed_lower_bound_states_get_exact_costs(pendulum_data, pendulum_env):
-    """With state noise the lower-bound pairs leave the dataset states; their costs come from a full exact search."""
+    """With state noise the lower-bound pairs leave the dataset states; their distances are exact up to d_max
+    (clipped there, so the cost h is exact), as a brute-force scan finds them."""
     model = DCRL_DFG(
         "MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_noise=0.5, dff_lower_bound_state_noise=1.0, **SMALL
     )
@@ -135,6 +136,11 @@ def test_perturbed_lower_bound_states_get_exact_costs(pendulum_data, pendulum_en
     assert th.equal(obs[rung == 0], batch.observations[th.as_tensor(rung == 0)])  # sigma = 0: the dataset state
     assert not th.equal(obs[rung == 4], batch.observations[th.as_tensor(rung == 4)])
     exact = brute_force_distances(model, obs.numpy(), batch.extra_actions[0].numpy())
-    np.testing.assert_allclose(batch.extra_distances[0, :, 0].numpy(), exact, rtol=1e-5, atol=1e-5)
+    d_max = model.constraint.d_max
+    assert (exact > d_max).any() and (exact < d_max).any()  # both sides of the clip are exercised
+    found = batch.extra_distances[0, :, 0].numpy()
+    np.testing.assert_allclose(found, np.minimum(exact, d_max), rtol=1e-5, atol=1e-5)
+    cost = model.constraint.cost_from_distance
+    np.testing.assert_allclose(cost(found), cost(exact.astype(np.float32)), rtol=1e-5, atol=1e-5)
     model.learn(20)  # the DFF's lower bound takes the perturbed states
     assert all(th.isfinite(p).all() for p in model.policy.parameters())

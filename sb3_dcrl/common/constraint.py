@@ -433,9 +433,18 @@ class DatasetConstraint:
         nearest: np.ndarray,
         certified: np.ndarray | None = None,
         bound_groups: int = 1,
+        clip: float | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Exact distances from candidate bounds: KD-tree search, for the uncertified queries only,
-        of keys closer than each bound. Returns ``(distances, nearest dataset indices)``."""
+        of keys closer than each bound. Returns ``(distances, nearest dataset indices)``.
+
+        :param clip: when given, the distances are exact up to ``clip`` and a larger one is reported as
+            ``clip`` (its index is then of a key at least that far): ``min(d, clip)`` is exact. With
+            ``clip = d_max`` the cost ``h`` is exact, and the search of a query far from the data stops at
+            ``d_max`` instead of finding its nearest key.
+        """
+        if clip is not None:
+            bound = np.minimum(bound, np.float32(clip))
         dist = bound.astype(np.float32).copy()
         nearest = nearest.astype(np.int64).copy()
         todo = np.arange(len(bound)) if certified is None else np.flatnonzero(~np.asarray(certified, dtype=bool))

@@ -48,7 +48,7 @@ class BatchDraw(NamedTuple):
     #: further actions whose distance to the data is wanted at the batch's states, ``(k, B, action_dim)``
     extra_actions: th.Tensor | None = None
     #: the states of :attr:`extra_actions` when they are not the batch's (e.g. perturbed), ``(k, B, obs_dim)``;
-    #: their searches are full ones (no candidate lists)
+    #: row ``i`` near batch state ``i``, whose candidates bound (and, for a small shift, certify) its search
     extra_observations: th.Tensor | None = None
 
 
@@ -80,7 +80,8 @@ class TrainingBatch(NamedTuple):
     next_distances: th.Tensor
     #: the target members at ``s'`` when they were computed with the queries, else ``None``
     target_values: EnsembleValues | None = None
-    #: distances of :attr:`BatchDraw.extra_actions`, ``(k, B, 1)``, when some were asked for
+    #: distances of :attr:`BatchDraw.extra_actions`, ``(k, B, 1)``, when some were asked for; exact up to
+    #: ``d_max`` and clipped there (their cost ``h`` is exact)
     extra_distances: th.Tensor | None = None
     #: :attr:`BatchDraw.extra_actions` themselves, ``(k, B, action_dim)``
     extra_actions: th.Tensor | None = None
@@ -193,15 +194,15 @@ class BatchDistances:
                 raise ValueError("skip_dominated_next_queries needs the target values at s' in the draw.")
             searched, outside = self._undominated(draw.target_values.dff, inside, outside, next_query)
             next_query = CandidateQuery(*(part[searched] for part in next_query))
-        extra_query: CandidateQuery | tuple[np.ndarray, np.ndarray] | None = None
-        if draw.extra_actions is not None and draw.extra_observations is not None:
-            extra_query = (
-                draw.extra_observations.flatten(0, 1).cpu().numpy(),
-                draw.extra_actions.flatten(0, 1).cpu().numpy(),
-            )
-        elif draw.extra_actions is not None:
+        extra_query: CandidateQuery | None = None
+        if draw.extra_actions is not None:
+            # Perturbed states take the candidates of the batch state they came from: their bound is valid
+            # anywhere, and certified when the shift is small (candidate_bounds).
             k = len(draw.extra_actions)
-            extra_query = constraint.candidate_bounds(samples.indices.repeat(k), draw.extra_actions.flatten(0, 1))
+            extra_obs = None if draw.extra_observations is None else draw.extra_observations.flatten(0, 1)
+            extra_query = constraint.candidate_bounds(
+                samples.indices.repeat(k), draw.extra_actions.flatten(0, 1), obs=extra_obs
+            )
         outside_query = (samples.next_observations[outside].cpu().numpy(), actions.dff_next[outside].cpu().numpy())
         timing = self.timing
         timing["next_queries"] += n_queries
@@ -239,13 +240,15 @@ class BatchDistances:
         outside: np.ndarray,
         next_bounds: np.ndarray,
         searched: np.ndarray,
-        extra_query: CandidateQuery | tuple[np.ndarray, np.ndarray] | None,
+        extra_query: CandidateQuery | None,
     ) -> _Distances:
         """Exact ``d(s, pi(s))``, its nearest dataset index, ``d(s', a')`` and the extra distances; timed.
 
         ``next_bounds`` are the candidate bounds of all in-dataset next states, ``searched`` those of
         them in ``next_query``; the others are dominated and keep their bound (see :meth:`_undominated`).
-        Dominated next states outside the dataset (not in ``outside``) get ``d_max``."""
+        Dominated next states outside the dataset (not in ``outside``) get ``d_max``. The extra distances
+        serve through their cost only: they are exact up to ``d_max`` and clipped there (``refine(clip=)``),
+        which spares the long searches of pairs far from the data."""
         start = time.perf_counter()
         constraint = self.constraint
         # One search for the policy's and the next states' queries (a call has a fixed cost).
@@ -261,10 +264,8 @@ class BatchDistances:
         if outside.any():
             d_next[outside] = constraint.query_scaled(*outside_query)[0]
         d_extra = None
-        if isinstance(extra_query, CandidateQuery):
-            d_extra = th.as_tensor(constraint.refine(*extra_query)[0], device=self.device)
-        elif extra_query is not None:  # states off the dataset: a full search
-            d_extra = th.as_tensor(constraint.query_scaled(*extra_query)[0], device=self.device)
+        if extra_query is not None:
+            d_extra = th.as_tensor(constraint.refine(*extra_query, clip=constraint.d_max)[0], device=self.device)
         self.timing["compute"] += time.perf_counter() - start
         return (
             th.as_tensor(distances[:n_policy], device=self.device),

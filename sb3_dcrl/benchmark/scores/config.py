@@ -135,5 +135,3 @@ def load_config(spec: str | Path, **overrides: Any) -> ScoresConfig:
     values = json.loads(path.read_text())
     values.update({k: v for k, v in overrides.items() if v is not None})
     return ScoresConfig(**values)
-
-

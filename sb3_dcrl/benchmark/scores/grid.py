@@ -109,8 +109,6 @@ def check_peer_python(peer_python: str) -> None:
         )
 
 
-
-
 # ---------------------------------------------------------------------------------------------- runs
 def _make_in_package(class_name: str, env: Any, data: Any, seed: int, kwargs: dict[str, Any]) -> Any:
     cls = in_package_classes()[class_name]

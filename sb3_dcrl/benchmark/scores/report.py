@@ -310,5 +310,3 @@ def write_report(
         plot_curves(config, results, static / f"scores-{config.name}.png")
         (static / f"scores-{config.name}.md").write_text(report_markdown(config, results, f"scores-{config.name}.png"))
     return report
-
-
