@@ -7,6 +7,7 @@ import os
 import stat
 import sys
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -76,10 +77,17 @@ def test_grid_runs_resumes_and_reports_from_stored_results(toycar_file, tmp_path
     for r in results:
         assert r["steps_curve"] == [10, 20] and np.isfinite(r["final_score"])
         assert r["final_score"] == pytest.approx(np.mean(r["score_curve"]))
+    # Every finished in-package run has its end-of-training OOD rates measured.
+    for r in results:
+        assert 0.0 <= r["ood_rate"] <= 1.0 and 0.0 <= r["ood_rate_visited"] <= 1.0
     report = bs.write_report(config, results, tmp_path)
     text = report.read_text()
-    # Two tables (score and best evaluation) of four in-package cells each.
-    assert "| toycar-tiny |" in text and text.count("(n = 2)") == 8 and "PRDC ablation" in text
+    # Three tables (score, best evaluation, OOD rate) of four in-package cells each.
+    assert "| toycar-tiny |" in text and text.count("(n = 2)") == 12 and "PRDC ablation" in text
+    assert "Out-of-distribution rate at the end of training" in text
+    # `scores --support` measures the finished runs that lack it, and only those.
+    (bs.run_dir(tmp_path, config, "toycar-tiny", "dcrl_dfg", 1) / "support.json").unlink()
+    assert grid.measure_support(config, tmp_path) == 1 and grid.measure_support(config, tmp_path) == 0
     assert (tmp_path / "curves.png").stat().st_size > 1000
     rows = (tmp_path / "scores.csv").read_text().splitlines()
     assert len(rows) == 5 and rows[0].startswith("dataset,algo,label,score_mean")
@@ -309,3 +317,29 @@ def test_variants_are_checked_and_labelled():
     assert bs.algorithm_label("v", config) == "v"
     with pytest.raises(ValueError, match="checkpoint_every"):
         bs.ScoresConfig("x", ["d"], ["bc"], [0], 10, 5, 1, 1, checkpoint_every=3)
+
+
+def test_the_end_of_training_ood_rate_is_the_exact_share_beyond_epsilon(toycar_file, tmp_path):
+    """measure_support: the share of (s, pi(s)) farther than epsilon from every key, by brute force."""
+    from sb3_dcrl import DCRL_DFG
+    from sb3_dcrl.benchmark.scores.support import measure_support
+    from sb3_dcrl.common.checkpoint import save_checkpoint
+    from sb3_dcrl.datasets.registry import load_dataset
+
+    data = load_dataset(str(toycar_file))
+    env = gym.make(toy_car.ENV_ID)
+    model = DCRL_DFG("MlpPolicy", env, dataset=data, seed=0, policy_kwargs={"net_arch": [16]}, prefetch=False)
+    model.learn(30)
+    peers.write_checkpoint(tmp_path, 30, lambda prefix: save_checkpoint(model, prefix), [], 0.0)
+    support = measure_support(tmp_path, "DCRL_DFG", toy_car.ENV_ID, data, states=400, episodes=2)
+    # The same states (seeded draw) and actions, against every dataset key.
+    drawn = np.sort(np.random.default_rng(0).choice(len(data), size=400, replace=False))
+    obs = data.observations[drawn]
+    constraint = model.constraint
+    keys = constraint.keys(obs, model.predict(obs, deterministic=True)[0]).astype(np.float64)
+    data_keys = constraint.dataset_keys.astype(np.float64)
+    distance = np.sqrt(((keys[:, None, :] - data_keys[None]) ** 2).sum(-1)).min(axis=1)
+    assert support["epsilon"] == pytest.approx(constraint.epsilon)
+    assert support["ood_rate"] == pytest.approx(float((distance > constraint.epsilon).mean()))
+    assert support["states"] == 400 and support["episodes"] == 2 and support["visited_pairs"] > 0
+    assert 0.0 <= support["ood_rate_visited"] <= 1.0

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from sb3_dcrl.benchmark import scores as package
 from sb3_dcrl.benchmark.scores.config import PEER_PYTHON_ENV, load_config
-from sb3_dcrl.benchmark.scores.grid import run_scores
+from sb3_dcrl.benchmark.scores.grid import measure_support, run_scores
 from sb3_dcrl.benchmark.scores.report import collect_results, write_report
 
 
@@ -33,6 +33,11 @@ def cli(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--docs", type=Path, default=None, help="also write docs/_static/scores-<config>.{md,png}")
     parser.add_argument("--launcher", choices=("local", "ray"), default="local", help="run the cells here or as Ray tasks")
     parser.add_argument("--address", default=None, help="--launcher ray: the cluster's address (default: a local Ray)")
+    parser.add_argument(
+        "--support",
+        action="store_true",
+        help="first measure the end-of-training OOD rate of finished in-package runs that lack it (scores.support)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     try:
@@ -47,6 +52,8 @@ def cli(argv: Sequence[str] | None = None) -> None:
         parser.error(str(error))
     out = args.out or Path("runs") / f"scores-{config.name}"
     failures: list[str] = []
+    if args.support:
+        print(f"[scores] measured the OOD rate of {measure_support(config, out)} finished run(s)")
     if args.report_only:
         results = collect_results(out, config)
     else:

@@ -275,9 +275,43 @@ def run_cell(config: ScoresConfig, cell: Cell, peer_python: str | None, bar: Any
                 **summary,
             },
         )
+        if is_in_package(algo, config):
+            measure_finished_run(config, cell)
         return "done"
     finally:
         release_run(folder)
+
+
+def measure_finished_run(config: ScoresConfig, cell: Cell) -> dict[str, Any] | None:
+    """The end-of-training out-of-distribution rates of a finished in-package run, stored in its folder
+    (:mod:`sb3_dcrl.benchmark.scores.support`); a failure is printed and leaves the run as it is."""
+    from sb3_dcrl.benchmark.scores.support import write_support
+
+    try:
+        class_name = algorithm_spec(cell.algo, config)["class"]
+        return write_support(cell.folder, class_name, cell.info.env_id, _load(cell.info.spec))
+    except Exception as error:  # the run itself is finished and reported either way
+        print(f"[scores] could not measure the OOD rate of {cell.info.label} {cell.algo} seed {cell.seed}: {error}")
+        return None
+
+
+def measure_support(config: ScoresConfig, out: str | Path) -> int:
+    """Measure every finished in-package run of ``config`` in ``out`` that has no measurement yet; returns how many."""
+    from sb3_dcrl.benchmark.scores.support import read_support
+
+    measured = 0
+    for spec in config.datasets:
+        info = None
+        for seed in config.seeds:
+            for algo in config.algorithms:
+                if not is_in_package(algo, config):
+                    continue
+                folder = run_dir(out, config, dataset_label(spec), algo, seed)
+                if read_support(folder) is not None or peers.read_result(folder) is None:
+                    continue
+                info = info or dataset_info(config, spec)
+                measured += measure_finished_run(config, Cell(info, algo, seed, folder)) is not None
+    return measured
 
 
 def run_scores(

@@ -21,6 +21,7 @@ from sb3_dcrl.benchmark.scores.config import (
     is_in_package,
 )
 from sb3_dcrl.benchmark.scores.store import constructor_defaults
+from sb3_dcrl.benchmark.scores.support import SUPPORT_EPISODES, read_support
 
 
 def collect_results(out: str | Path, config: ScoresConfig) -> list[dict[str, Any]]:
@@ -38,6 +39,7 @@ def collect_results(out: str | Path, config: ScoresConfig) -> list[dict[str, Any
         curve = [100.0 * (float(np.mean(e["returns"])) - low) / (high - low) for e in evaluations]
         if len(curve) < config.final_evaluations:
             continue
+        support = read_support(path.parent) or {}
         results.append(
             {
                 **settings,
@@ -48,6 +50,9 @@ def collect_results(out: str | Path, config: ScoresConfig) -> list[dict[str, Any
                 "final_return": float(np.mean([np.mean(e["returns"]) for e in evaluations[-config.final_evaluations :]])),
                 "train_seconds": float(evaluations[-1]["seconds"]),
                 "steps_per_second": float(settings["steps"] / max(evaluations[-1]["seconds"], 1e-9)),
+                # End-of-training out-of-distribution rates (in-package runs; NaN where not measured).
+                "ood_rate": float(support.get("ood_rate", np.nan)),
+                "ood_rate_visited": float(support.get("ood_rate_visited", np.nan)),
             }
         )
     return results
@@ -62,6 +67,9 @@ def summarize(results: Sequence[dict[str, Any]], config: ScoresConfig | None = N
     for (dataset, algo), group in groups.items():
         scores = np.array([r["final_score"] for r in group])
         best = np.array([r.get("best_score", np.nan) for r in group])
+        ood = np.array([r.get("ood_rate", np.nan) for r in group])
+        ood_visited = np.array([r.get("ood_rate_visited", np.nan) for r in group])
+        measured = ~np.isnan(ood)
         rows.append(
             {
                 "dataset": dataset,
@@ -75,6 +83,11 @@ def summarize(results: Sequence[dict[str, Any]], config: ScoresConfig | None = N
                 "steps": group[0]["steps"],
                 "train_seconds_mean": float(np.mean([r["train_seconds"] for r in group])),
                 "steps_per_second_mean": float(np.mean([r.get("steps_per_second", np.nan) for r in group])),
+                "ood_mean": float(ood[measured].mean()) if measured.any() else np.nan,
+                "ood_std": float(ood[measured].std()) if measured.any() else np.nan,
+                "ood_visited_mean": float(ood_visited[measured].mean()) if measured.any() else np.nan,
+                "ood_visited_std": float(ood_visited[measured].std()) if measured.any() else np.nan,
+                "ood_seeds": int(measured.sum()),
             }
         )
     order = {a: i for i, a in enumerate(report_order(config))}
@@ -89,7 +102,8 @@ def report_order(config: ScoresConfig | None) -> list[str]:
 def markdown_table(config: ScoresConfig, rows: Sequence[dict[str, Any]], column: str = "score") -> str:
     """Datasets × algorithms; each cell ``mean ± std (n = seeds)`` of the normalised score (``column="score"``,
     the best in bold) or of the best evaluation (``"best"``), or the mean training time and gradient steps
-    per second of a run (``"time"``, evaluations excluded)."""
+    per second of a run (``"time"``, evaluations excluded), or the end-of-training out-of-distribution rates at
+    dataset states and at visited states (``"ood"``, :mod:`~sb3_dcrl.benchmark.scores.support`)."""
     datasets = list(dict.fromkeys(r["dataset"] for r in rows))
     algos = [a for a in config.algorithms if any(r["algo"] == a for r in rows)]
     cell = {(r["dataset"], r["algo"]): r for r in rows}
@@ -108,6 +122,14 @@ def markdown_table(config: ScoresConfig, rows: Sequence[dict[str, Any]], column:
                 continue
             if column == "time":
                 cells.append(f"{r['train_seconds_mean']:.0f} s ({r['steps_per_second_mean']:.0f} steps/s)")
+                continue
+            if column == "ood":
+                cells.append(
+                    "not measured"
+                    if not r.get("ood_seeds")
+                    else f"{r['ood_mean']:.3f} ± {r['ood_std']:.3f} / {r['ood_visited_mean']:.3f} ± "
+                    f"{r['ood_visited_std']:.3f} (n = {r['ood_seeds']})"
+                )
                 continue
             std = r["best_std"] if column == "best" else r["score_std"]
             text = f"{r[key]:.1f} ± {std:.1f} (n = {r['seeds']})"
@@ -136,6 +158,21 @@ def where_dcrl_loses(rows: Sequence[dict[str, Any]]) -> list[str]:
                 + "."
             )
     return lines
+
+
+def ood_section(config: ScoresConfig, rows: Sequence[dict[str, Any]]) -> list[str]:
+    """The report's lines on the end-of-training out-of-distribution rates, if any run was measured."""
+    if not any(r.get("ood_seeds") for r in rows):
+        return []
+    return [
+        "Out-of-distribution rate at the end of training, at dataset states / at the states the policy visits in "
+        f"{SUPPORT_EPISODES} episodes: the share of pairs `(s, pi(s))` farther than epsilon from every dataset key "
+        "(exact), with one constraint of the package defaults for every algorithm (mean ± std over the measured "
+        "seeds; the d3rlpy peers are not measured):",
+        "",
+        markdown_table(config, rows, column="ood"),
+        "",
+    ]
 
 
 def hyperparameter_table(config: ScoresConfig) -> str:
@@ -268,6 +305,7 @@ def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plo
             "",
             markdown_table(config, rows, column="time"),
             "",
+            *ood_section(config, rows),
             "Settings of each algorithm in this configuration:",
             "",
             hyperparameter_table(config),
@@ -294,7 +332,7 @@ def write_report(
         writer.writeheader()
         writer.writerows(rows)
     run_fields = ["dataset", "algo", "seed", "steps", "eval_every", "eval_episodes", "final_score", "best_score"]
-    run_fields += ["final_return", "train_seconds", "steps_per_second"]
+    run_fields += ["final_return", "train_seconds", "steps_per_second", "ood_rate", "ood_rate_visited"]
     with (out / "runs.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=run_fields, extrasaction="ignore")
         writer.writeheader()
