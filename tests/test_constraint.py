@@ -34,7 +34,7 @@ def brute_force(constraint: DatasetConstraint, data: OfflineDataset, obs: np.nda
     return dist.min(1), dist
 
 
-@pytest.mark.parametrize("search", ["kdtree", "brute"])
+@pytest.mark.parametrize("search", ["kdtree", "brute", "torch"])
 @pytest.mark.parametrize("beta", [0.5, 2.0, 5.0])
 def test_distance_matches_brute_force(beta: float, search: str) -> None:
     data = trajectory_dataset()
@@ -85,7 +85,7 @@ def test_cost_signs_and_forms(kind: str) -> None:
     ("neighbours", "window", "search"),
     [
         *[(0, 0, "kdtree"), (0, 2, "kdtree"), (1, 0, "kdtree"), (8, 0, "kdtree"), (64, 0, "kdtree")],
-        *[(0, 2, "brute"), (8, 0, "brute")],
+        *[(0, 2, "brute"), (8, 0, "brute"), (8, 0, "torch")],
     ],
 )
 def test_distance_at_indices_is_exact(noise: float, neighbours: int, window: int, search: str) -> None:
@@ -124,7 +124,7 @@ def test_action_space_rescaling() -> None:
     )
 
 
-@pytest.mark.parametrize("search", ["kdtree", "brute"])
+@pytest.mark.parametrize("search", ["kdtree", "brute", "torch"])
 def test_epsilon_calibration_is_leave_one_out_percentile(search: str) -> None:
     data = trajectory_dataset(n=800, duplicates=50)
     constraint = DatasetConstraint(data, epsilon_percentile=75.0, search=search)  # type: ignore[arg-type]
@@ -201,7 +201,7 @@ def test_candidate_bounds_at_off_dataset_states_are_exact(neighbours: int) -> No
     np.testing.assert_allclose(all_dist[np.arange(200), nearest], expected, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("search", ["kdtree", "brute"])
+@pytest.mark.parametrize("search", ["kdtree", "brute", "torch"])
 def test_refine_with_a_clip_is_exact_below_it_and_reports_the_clip_above(search: str) -> None:
     """refine(clip=c) gives min(d, c) exactly: near pairs keep their distance and nearest key, far ones get c."""
     data = trajectory_dataset()

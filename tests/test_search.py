@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch as th
 
 from sb3_dcrl.common.constraint import AUTO_BRUTE_FORCE_MIN_KEY_DIM, DatasetConstraint
 from sb3_dcrl.common.search import BruteForceIndex
@@ -103,3 +104,51 @@ def test_auto_candidate_lists_with_the_full_scan_and_their_exactness(monkeypatch
         expected = reference(constraint.dataset_keys, keys).min(1)
         np.testing.assert_allclose(dist.numpy(), expected, rtol=1e-5, atol=1e-5)
     assert constraint.certified_count > 0
+
+
+def test_a_lower_matmul_precision_widens_the_certificate_and_stays_exact() -> None:
+    """Under TF32 or bfloat16 products (set_float32_matmul_precision) the error bound grows with the unit
+    round-off: fewer answers are certified, the rescans keep every answer exact."""
+    from sb3_dcrl.common.search import matmul_unit_roundoff
+
+    rng = np.random.default_rng(3)
+    data = np.cumsum(rng.normal(0, 0.3, (4000, 23)), axis=0).astype(np.float32)
+    queries = (data[rng.integers(0, 4000, 300)] + rng.normal(0, 0.3, (300, 23))).astype(np.float32)
+    expected = reference(data, queries).min(axis=1)
+    previous = th.get_float32_matmul_precision()
+    rescans = {}
+    try:
+        for precision, unit in (("highest", 2.0**-24), ("high", 2.0**-11), ("medium", 2.0**-8)):
+            th.set_float32_matmul_precision(precision)
+            assert matmul_unit_roundoff(th.device("cpu")) == unit
+            index = BruteForceIndex(data, extra_candidates=2)
+            dist, _ = index.query(queries)
+            np.testing.assert_allclose(dist, expected, rtol=1e-5, atol=1e-5)
+            rescans[precision] = index.rescanned_count
+    finally:
+        th.set_float32_matmul_precision(previous)
+    assert rescans["highest"] <= rescans["high"] <= rescans["medium"] and rescans["medium"] > rescans["highest"]
+
+
+def test_the_torch_search_gives_the_kdtree_answers() -> None:
+    """search="torch" (the full scan on a device; the CPU here) against pykdtree, with its candidate lists."""
+    rng = np.random.default_rng(4)
+    obs = np.cumsum(rng.normal(0, 0.2, (3000, 11)), axis=0).astype(np.float32)
+    data = OfflineDataset(
+        obs,
+        rng.uniform(-1, 1, (3000, 3)).astype(np.float32),
+        np.zeros(3000, np.float32),
+        np.roll(obs, -1, 0),
+        np.zeros(3000, np.float32),
+        np.zeros(3000, np.float32),
+    )
+    kdtree, torch_search = DatasetConstraint(data, search="kdtree"), DatasetConstraint(data, search="torch")
+    assert torch_search.search == "torch" and isinstance(torch_search.tree, BruteForceIndex)
+    assert torch_search.search_device == th.device("cpu")
+    np.testing.assert_array_equal(torch_search.neighbour_radius, kdtree.neighbour_radius)
+    queries = (obs[rng.integers(0, 3000, 500)] + rng.normal(0, 0.3, (500, 11))).astype(np.float32)
+    actions = rng.uniform(-1, 1, (500, 3)).astype(np.float32)
+    np.testing.assert_allclose(
+        torch_search.distance(queries, actions), kdtree.distance(queries, actions), rtol=1e-5, atol=1e-6
+    )
+    assert torch_search.epsilon == pytest.approx(kdtree.epsilon, rel=1e-5)

@@ -58,7 +58,9 @@ class DFFActorCritic(OfflineAlgorithm):
     :param candidate_neighbours: nearest dataset states kept per dataset state as candidates of the exact
         search (0: trajectory window only; ``None``: see :class:`~sb3_dcrl.common.constraint.DatasetConstraint`)
     :param neighbour_window: trajectory neighbours used as candidates when ``candidate_neighbours=0``
-    :param search: exact search of the uncertified queries: ``"kdtree"``, ``"brute"`` or ``"auto"``
+    :param search: exact search of the uncertified queries: ``"kdtree"``, ``"brute"``, ``"torch"`` (the full
+        scan on the model's ``device``, e.g. the training GPU) or ``"auto"`` (see
+        :class:`~sb3_dcrl.common.constraint.DatasetConstraint`)
     :param stats_window_size: SB3 logging window
     :param tensorboard_log: tensorboard log folder
     :param policy_kwargs: extra arguments of the policy (e.g. ``net_arch``)
@@ -165,6 +167,7 @@ class DFFActorCritic(OfflineAlgorithm):
             "neighbour_window": self.neighbour_window,
             # getattr: models saved before the option existed load with the default
             "search": getattr(self, "search", "auto"),
+            "search_device": self.device,
         }
 
     def _on_dataset_attached(self, constraint: DatasetConstraint) -> None:

@@ -48,7 +48,7 @@ AUTO_CANDIDATE_MAX_BRUTE_BUILD = 100_000
 #: than this many dimensions, and uses the KD-tree below (see docs/constraint.md for the measurement)
 AUTO_BRUTE_FORCE_MIN_KEY_DIM = 40
 
-SearchKind = Literal["auto", "kdtree", "brute"]
+SearchKind = Literal["auto", "kdtree", "brute", "torch"]
 
 
 def set_kdtree_threads(n_threads: int) -> bool:
@@ -121,8 +121,10 @@ class DatasetConstraint:
     :param leafsize: leaf size of the KD-tree
     :param search: the exact search of :meth:`query` and of the uncertified training queries: ``"kdtree"``
         (pykdtree), ``"brute"`` (a certified full scan by matrix products, faster for keys of many
-        dimensions, :class:`~sb3_dcrl.common.search.BruteForceIndex`) or ``"auto"`` (``"brute"`` above
-        :data:`AUTO_BRUTE_FORCE_MIN_KEY_DIM` key dimensions); both are exact
+        dimensions, :class:`~sb3_dcrl.common.search.BruteForceIndex`), ``"torch"`` (that scan with the keys on
+        ``search_device``, e.g. the training GPU) or ``"auto"`` (``"brute"`` above
+        :data:`AUTO_BRUTE_FORCE_MIN_KEY_DIM` key dimensions, else ``"kdtree"``); all are exact
+    :param search_device: the device of ``search="torch"`` (default the CPU)
     :param kdtree_threads: OpenMP threads of pykdtree's queries (a process-wide setting, see
         :func:`set_kdtree_threads`); 1 by default, the fastest for training batches; ``None``
         leaves it as it is
@@ -147,11 +149,12 @@ class DatasetConstraint:
         leafsize: int = 16,
         search: SearchKind = "auto",
         kdtree_threads: int | None = 1,
+        search_device: th.device | str = "cpu",
     ) -> None:
         if not beta > 0:
             raise ValueError(f"beta must be > 0, got {beta}.")
-        if search not in ("auto", "kdtree", "brute"):
-            raise ValueError(f"search must be 'auto', 'kdtree' or 'brute', got {search!r}.")
+        if search not in ("auto", "kdtree", "brute", "torch"):
+            raise ValueError(f"search must be 'auto', 'kdtree', 'brute' or 'torch', got {search!r}.")
         if not 0.0 < epsilon_percentile <= 100.0:
             raise ValueError(f"epsilon_percentile must be in (0, 100], got {epsilon_percentile}.")
         if epsilon is not None and not np.isfinite(epsilon):
@@ -164,7 +167,7 @@ class DatasetConstraint:
             search = "brute" if dataset.obs_dim + dataset.action_dim > AUTO_BRUTE_FORCE_MIN_KEY_DIM else "kdtree"
         if candidate_neighbours is None:
             small_states = dataset.obs_dim <= AUTO_CANDIDATE_MAX_STATE_DIM
-            affordable_scan = search == "brute" and len(dataset) <= AUTO_CANDIDATE_MAX_BRUTE_BUILD
+            affordable_scan = search in ("brute", "torch") and len(dataset) <= AUTO_CANDIDATE_MAX_BRUTE_BUILD
             candidate_neighbours = AUTO_CANDIDATES if small_states or affordable_scan else 0
         if candidate_neighbours < 0:
             raise ValueError(f"candidate_neighbours must be >= 0, got {candidate_neighbours}.")
@@ -192,11 +195,15 @@ class DatasetConstraint:
         self.scaled_actions = self.scale_actions(dataset.actions)
         #: dataset keys ``[beta * s_hat, a]``, ``(N, obs_dim + action_dim)``: the one copy of the data
         self.dataset_keys = np.ascontiguousarray(self._keys_scaled(dataset.observations, self.scaled_actions))
-        #: the search in use, ``"kdtree"`` or ``"brute"``
+        #: the search in use, ``"kdtree"``, ``"brute"`` or ``"torch"``
         self.search: SearchKind = search
+        #: the device of the full scan (the CPU unless ``search="torch"``)
+        self.search_device = th.device(search_device) if search == "torch" else th.device("cpu")
         #: the exact nearest-neighbour index over :attr:`dataset_keys` (same ``query`` call either way)
         self.tree: KDTree | BruteForceIndex = (
-            KDTree(self.dataset_keys, leafsize=leafsize) if search == "kdtree" else BruteForceIndex(self.dataset_keys)
+            KDTree(self.dataset_keys, leafsize=leafsize)
+            if search == "kdtree"
+            else BruteForceIndex(self.dataset_keys, device=self.search_device)
         )
         self.epsilon_percentile = float(epsilon_percentile)
         #: the cost form of :meth:`cost_from_distance`
@@ -247,10 +254,12 @@ class DatasetConstraint:
         start = time.perf_counter()
         n, k = len(self.dataset_keys), self.candidate_neighbours
         states = np.ascontiguousarray(self.dataset_keys[:, : self.obs_dim])
-        state_tree = KDTree(states, leafsize=leafsize) if self.search == "kdtree" else BruteForceIndex(states)
+        # The full scan builds the lists in N^2 work: on an accelerator, or where asked for on the CPU.
+        scan = self.search == "brute" or (self.search == "torch" and self.search_device.type != "cpu")
+        state_tree = BruteForceIndex(states, device=self.search_device) if scan else KDTree(states, leafsize=leafsize)
         index = np.empty((n, k), dtype=np.int32)
         radius = np.empty(n, dtype=np.float32)
-        if self.search == "brute":
+        if scan:
             chunk = min(chunk, 4096)  # a full scan per chunk: show progress sooner
         chunks = range(0, n, chunk)
         if n > 4 * chunk:  # a few seconds per chunk: show progress

@@ -6,14 +6,19 @@ queries, against 0.54 s for a plain ``torch.cdist`` over all keys. :class:`Brute
 every key with matrix products (BLAS speed) and stays **exact**:
 
 - the squared distances ``|q|^2 + |x|^2 - 2 q.x`` from a float32 matrix product carry a rounding
-  error, bounded per pair by ``err = c * (|q|^2 + |x|^2)`` with ``c = 2 (D + 4) 2^-24`` (D the key
-  dimension; the usual bound of a D-term float32 dot product, doubled);
+  error, bounded per pair by ``err = c * (|q|^2 + |x|^2)`` with ``c = 2 (D + 4) u`` (D the key
+  dimension, ``u = 2^-24`` the float32 unit round-off, larger where torch lets products run in TF32 or
+  bfloat16, :func:`matmul_unit_roundoff`; the usual bound of a D-term dot product, doubled);
 - per query the ``k + extra`` keys of smallest ``|x|^2 - 2 q.x`` are kept and their distances
   recomputed from the differences ``q - x`` (the reference computation);
 - the answer is **certified** when its k-th distance squared is at most the smallest approximate
   squared distance of the keys left out less the largest error: none of them can be closer. The few
   queries without a certificate are scanned again from the differences, chunk by chunk, which is the
   definition of the nearest key.
+
+With ``device`` the keys stay on that device (e.g. the training GPU, ``search="torch"`` of
+:class:`~sb3_dcrl.common.constraint.DatasetConstraint`) and every product runs there; queries and answers
+cross as numpy arrays, a few kilobytes per training batch.
 """
 
 from __future__ import annotations
@@ -23,6 +28,21 @@ import torch as th
 
 #: float32 unit round-off
 _UNIT_ROUNDOFF = 2.0**-24
+
+
+def matmul_unit_roundoff(device: th.device) -> float:
+    """Unit round-off of float32 matrix products on ``device`` under torch's current precision settings.
+
+    ``torch.set_float32_matmul_precision("high")`` (or ``allow_tf32`` on CUDA) lets products run in TF32,
+    with a 10-bit mantissa, and ``"medium"`` in bfloat16: the certificate must then allow for their larger
+    error, or it could certify a wrong neighbour.
+    """
+    precision = th.get_float32_matmul_precision()
+    if precision == "medium":
+        return 2.0**-8
+    if precision == "high" or (device.type == "cuda" and th.backends.cuda.matmul.allow_tf32):
+        return 2.0**-11
+    return _UNIT_ROUNDOFF
 
 
 class BruteForceIndex:
@@ -36,9 +56,17 @@ class BruteForceIndex:
     :param chunk_size: data points per matrix product
     :param query_block: queries per matrix product (memory: ``query_block * chunk_size`` floats, 64 MiB by default)
     :param extra_candidates: candidates kept beyond ``k`` per query before certification
+    :param device: where the keys live and the products run (default the CPU, sharing ``data``'s memory)
     """
 
-    def __init__(self, data: np.ndarray, chunk_size: int = 16_384, query_block: int = 1024, extra_candidates: int = 8) -> None:
+    def __init__(
+        self,
+        data: np.ndarray,
+        chunk_size: int = 16_384,
+        query_block: int = 1024,
+        extra_candidates: int = 8,
+        device: th.device | str = "cpu",
+    ) -> None:
         data = np.ascontiguousarray(data, dtype=np.float32)
         if data.ndim != 2 or len(data) == 0:
             raise ValueError(f"data must be a non-empty (N, D) array, got shape {data.shape}.")
@@ -46,10 +74,10 @@ class BruteForceIndex:
         self.chunk_size = int(chunk_size)
         self.query_block = int(query_block)
         self.extra_candidates = int(extra_candidates)
-        self._data_t = th.from_numpy(data)
+        self.device = th.device(device)
+        self._data_t = th.from_numpy(data).to(self.device)
         self._sq_norms = (self._data_t.double() ** 2).sum(dim=1).float()
         self._max_sq_norm = float(self._sq_norms.max())
-        self._error_coef = 2.0 * (self.dim + 4) * _UNIT_ROUNDOFF
         #: queries whose fast answer had no certificate and were scanned again (a counter)
         self.rescanned_count = 0
 
@@ -57,15 +85,15 @@ class BruteForceIndex:
         self, query_pts: np.ndarray, k: int = 1, distance_upper_bound: float | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """Exact ``k`` nearest data points of each query: ``(distances, indices)`` (see the class)."""
-        queries = th.from_numpy(np.ascontiguousarray(query_pts, dtype=np.float32).reshape(-1, self.dim))
+        queries = th.from_numpy(np.ascontiguousarray(query_pts, dtype=np.float32).reshape(-1, self.dim)).to(self.device)
         if not 1 <= k <= self.n:
             raise ValueError(f"k must be in [1, {self.n}], got {k}.")
         with th.no_grad():
             # Blocks of queries bound the memory of the distance matrices (query_block x chunk_size floats).
             parts = [self._certified_knn(block, k) for block in th.split(queries, self.query_block)]
             sq_dist, index = th.cat([p[0] for p in parts]), th.cat([p[1] for p in parts])
-        dist = sq_dist.sqrt().numpy().astype(np.float32)
-        idx = index.numpy().astype(np.int64)
+        dist = sq_dist.sqrt().cpu().numpy().astype(np.float32)
+        idx = index.cpu().numpy().astype(np.int64)
         if distance_upper_bound is not None:
             outside = dist > distance_upper_bound
             dist[outside] = np.inf
@@ -77,8 +105,8 @@ class BruteForceIndex:
         keep = min(self.n, k + self.extra_candidates)
         q_sq = (queries.double() ** 2).sum(dim=1).float()
         # Ranking by |x|^2 - 2 q.x (|q|^2 is the same for a whole row): one matrix product per chunk.
-        best_rank = th.full((m, keep), np.inf)
-        best_index = th.zeros((m, keep), dtype=th.long)
+        best_rank = th.full((m, keep), np.inf, device=self.device)
+        best_index = th.zeros((m, keep), dtype=th.long, device=self.device)
         for lo in range(0, self.n, self.chunk_size):
             chunk = self._data_t[lo : lo + self.chunk_size]
             rank = th.addmm(self._sq_norms[None, lo : lo + self.chunk_size], queries, chunk.T, alpha=-2.0)
@@ -92,7 +120,8 @@ class BruteForceIndex:
         if keep < self.n:
             # A key left out ranks at least the last kept one; its squared distance is at least that
             # rank plus |q|^2, less the rounding error of the product, bounded with the largest |x|^2.
-            error = self._error_coef * (q_sq + self._max_sq_norm)
+            # Read at each call: the precision setting may change after the index is built.
+            error = 2.0 * (self.dim + 4) * matmul_unit_roundoff(self.device) * (q_sq + self._max_sq_norm)
             certified = sq_dist[:, -1] <= best_rank[:, -1] + q_sq - error
             rescan = th.nonzero(~certified)[:, 0]
             if len(rescan) > 0:
@@ -102,13 +131,13 @@ class BruteForceIndex:
 
     def _full_scan(self, queries: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor]:
         """k nearest by the differences to every data point, in chunks (the definition; slow)."""
-        best = th.full((len(queries), k), np.inf)
-        best_index = th.zeros((len(queries), k), dtype=th.long)
+        best = th.full((len(queries), k), np.inf, device=self.device)
+        best_index = th.zeros((len(queries), k), dtype=th.long, device=self.device)
         step = max(1, self.chunk_size // 16)
         for lo in range(0, self.n, step):
             chunk = self._data_t[lo : lo + step]
             sq = ((chunk[None, :, :] - queries[:, None, :]) ** 2).sum(dim=2)
-            chunk_index = th.arange(lo, lo + len(chunk)).expand(len(queries), -1)
+            chunk_index = th.arange(lo, lo + len(chunk), device=self.device).expand(len(queries), -1)
             best, best_index = _keep_smallest(best, best_index, sq, chunk_index, k)
         return best, best_index
 

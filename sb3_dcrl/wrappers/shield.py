@@ -238,7 +238,8 @@ class Shield:
         if self._state_index is None:
             assert self.constraint is not None
             states = np.ascontiguousarray(self.constraint.dataset_keys[:, : self.constraint.obs_dim])
-            self._state_index = KDTree(states) if self.constraint.search == "kdtree" else BruteForceIndex(states)
+            kdtree = self.constraint.search == "kdtree"
+            self._state_index = KDTree(states) if kdtree else BruteForceIndex(states, device=self.constraint.search_device)
         return self._state_index
 
     def project_indices(self, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
