@@ -19,7 +19,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 
 from sb3_dcrl.common.constraint import CostKind, DatasetConstraint, SearchKind
-from sb3_dcrl.common.distances import BatchDistances, BatchDraw, PrefetchingBatchDistances, StepActions
+from sb3_dcrl.common.distances import TIMING_KEYS, BatchDistances, BatchDraw, PrefetchingBatchDistances, StepActions
 from sb3_dcrl.common.offline import DatasetSpec, OfflineAlgorithm
 from sb3_dcrl.common.policies import DFF_TWINS, DCRLPolicy, EnsembleValues
 
@@ -213,7 +213,7 @@ class DFFActorCritic(OfflineAlgorithm):
         """Time spent on nearest neighbours: :attr:`~sb3_dcrl.common.distances.BatchDistances.timing`
         (all zeros without a dataset); the throughput benchmark reads it."""
         if self.batch_distances is None:
-            return dict.fromkeys(("step", "candidates", "compute", "wait", "steps", "next_queries", "next_skipped"), 0.0)
+            return dict.fromkeys(TIMING_KEYS, 0.0)
         return self.batch_distances.timing
 
     def reset_nn_timing(self) -> None:

@@ -443,6 +443,7 @@ class DatasetConstraint:
         certified: np.ndarray | None = None,
         bound_groups: int = 1,
         clip: float | None = None,
+        skip: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Exact distances from candidate bounds: KD-tree search, for the uncertified queries only,
         of keys closer than each bound. Returns ``(distances, nearest dataset indices)``.
@@ -451,12 +452,16 @@ class DatasetConstraint:
             ``clip`` (its index is then of a key at least that far): ``min(d, clip)`` is exact. With
             ``clip = d_max`` the cost ``h`` is exact, and the search of a query far from the data stops at
             ``d_max`` instead of finding its nearest key.
+        :param skip: queries left out of the search: they keep their (clipped) bound, an upper bound of the
+            distance only, and count as neither certified nor searched (the caller knows it needs no more)
         """
         if clip is not None:
             bound = np.minimum(bound, np.float32(clip))
         dist = bound.astype(np.float32).copy()
         nearest = nearest.astype(np.int64).copy()
-        todo = np.arange(len(bound)) if certified is None else np.flatnonzero(~np.asarray(certified, dtype=bool))
+        certified = np.zeros(len(bound), dtype=bool) if certified is None else np.asarray(certified, dtype=bool)
+        skip = np.zeros(len(bound), dtype=bool) if skip is None else np.asarray(skip, dtype=bool)
+        todo = np.flatnonzero(~certified & ~skip)
         order = todo[np.argsort(bound[todo])]
         for group in np.array_split(order, max(1, min(bound_groups, len(order)))):
             if len(group) == 0:
@@ -470,8 +475,8 @@ class DatasetConstraint:
             dist[group[found]] = d[found]
             nearest[group[found]] = i[found]
             self.tree_improved_count += int(found.sum())
-        self.refined_count += len(bound)
-        self.certified_count += len(bound) - len(todo)
+        self.refined_count += len(bound) - int(skip.sum())
+        self.certified_count += int(certified.sum())
         return dist, nearest
 
     def _torch_tensors(self, device: th.device) -> _DeviceTensors:

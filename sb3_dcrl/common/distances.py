@@ -27,6 +27,21 @@ from sb3_dcrl.common.policies import EnsembleValues
 _Distances = tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None]
 
 
+#: the counters of :attr:`BatchDistances.timing`
+TIMING_KEYS = (
+    "step",
+    "candidates",
+    "compute",
+    "wait",
+    "steps",
+    "next_queries",
+    "next_skipped",
+    "extra_queries",
+    "extra_skipped",
+    "extra_searched_late",
+)
+
+
 class StepActions(NamedTuple):
     """The actions a training step needs at its batch, computed without gradients before its update."""
 
@@ -50,6 +65,9 @@ class BatchDraw(NamedTuple):
     #: the states of :attr:`extra_actions` when they are not the batch's (e.g. perturbed), ``(k, B, obs_dim)``;
     #: row ``i`` near batch state ``i``, whose candidates bound (and, for a small shift, certify) its search
     extra_observations: th.Tensor | None = None
+    #: ``(k, B)``, the smallest DFF member at each extra pair when the draw was made: a query whose cost
+    #: cannot exceed it is left out of the search (see :attr:`TrainingBatch.extra_skipped`)
+    extra_floor: th.Tensor | None = None
 
 
 class TrainingBatch(NamedTuple):
@@ -87,6 +105,11 @@ class TrainingBatch(NamedTuple):
     extra_actions: th.Tensor | None = None
     #: :attr:`BatchDraw.extra_observations` (``None``: the batch's states)
     extra_observations: th.Tensor | None = None
+    #: ``(k, B, 1)``, the extra pairs left out of the search because :attr:`BatchDraw.extra_floor` was at
+    #: least the cost of their candidate bound ``U``: their distance holds ``min(U, d_max)``, an upper bound
+    #: of the exact one, and a step must search them (:meth:`BatchDistances.search_now`) unless its own DFF
+    #: values still dominate that cost
+    extra_skipped: th.Tensor | None = None
 
 
 def concat_batches(batches: Sequence[TrainingBatch]) -> TrainingBatch:
@@ -109,6 +132,7 @@ def concat_batches(batches: Sequence[TrainingBatch]) -> TrainingBatch:
 class _Pending(NamedTuple):
     draw: BatchDraw
     distances: Future | _Distances
+    extra_skipped: th.Tensor | None = None
 
 
 class BatchDistances:
@@ -140,10 +164,9 @@ class BatchDistances:
         """Reset :attr:`timing`: cumulative seconds of the training steps (``step``), of the candidate bounds
         (``candidates``), of the exact search (``compute``, in the worker when prefetching) and of the step
         waiting for it (``wait``), the number of ``steps``, of next-state queries (``next_queries``) and of
-        those left out as dominated (``next_skipped``)."""
-        self.timing: dict[str, float] = dict.fromkeys(
-            ("step", "candidates", "compute", "wait", "steps", "next_queries", "next_skipped"), 0.0
-        )
+        those left out as dominated (``next_skipped``), of extra queries (``extra_queries``), of those left out
+        of the search as dominated (``extra_skipped``) and of those a step searched after all (``extra_searched_late``)."""
+        self.timing: dict[str, float] = dict.fromkeys(TIMING_KEYS, 0.0)
         self._timing_logged = dict(self.timing)
 
     def next_batch(self, batch_size: int) -> TrainingBatch:
@@ -172,6 +195,18 @@ class BatchDistances:
     def close(self) -> None:
         """Drop any queued work (training stops)."""
 
+    def search_now(self, obs: th.Tensor, scaled_actions: th.Tensor, bound: th.Tensor) -> th.Tensor:
+        """Exact ``min(d, bound)`` of pairs whose distance is at most ``bound`` or beyond it unneeded (``bound``
+        ``min(U, d_max)`` of :attr:`TrainingBatch.extra_skipped` pairs), searched now; counted as waiting."""
+        start = time.perf_counter()
+        constraint = self.constraint
+        keys = constraint._keys_scaled(obs.detach().cpu().numpy(), scaled_actions.detach().cpu().numpy())
+        bound_np = bound.detach().cpu().numpy().reshape(-1)
+        distance, _ = constraint.refine(keys, bound_np, np.zeros(len(bound_np), dtype=np.int64))
+        self.timing["extra_searched_late"] += len(bound_np)
+        self.timing["wait"] += time.perf_counter() - start
+        return th.as_tensor(distance, device=bound.device).reshape(bound.shape)
+
     # ------------------------------------------------------------------------------------------ internals
     def _run(self, search: Callable[..., _Distances], *args: Any) -> Future | _Distances:
         return search(*args)
@@ -195,6 +230,7 @@ class BatchDistances:
             searched, outside = self._undominated(draw.target_values.dff, inside, outside, next_query)
             next_query = CandidateQuery(*(part[searched] for part in next_query))
         extra_query: CandidateQuery | None = None
+        extra_skipped, extra_skip = None, None
         if draw.extra_actions is not None:
             # Perturbed states take the candidates of the batch state they came from: their bound is valid
             # anywhere, and certified when the shift is small (candidate_bounds).
@@ -203,13 +239,22 @@ class BatchDistances:
             extra_query = constraint.candidate_bounds(
                 samples.indices.repeat(k), draw.extra_actions.flatten(0, 1), obs=extra_obs
             )
+            self.timing["extra_queries"] += len(extra_query.bound)
+            if draw.extra_floor is not None:
+                # Dominated: every DFF member already at least the largest cost the pair can have, h(U); its
+                # lower-bound loss term is zero whatever the exact distance (the step checks with its own DFF).
+                top = constraint.cost_from_distance(th.as_tensor(np.minimum(extra_query.bound, constraint.d_max)))
+                skip = (draw.extra_floor.flatten().cpu() >= top).numpy() & ~extra_query.certified
+                self.timing["extra_skipped"] += int(skip.sum())
+                extra_skip = skip
+                extra_skipped = th.as_tensor(skip, device=self.device).reshape(k, -1, 1)
         outside_query = (samples.next_observations[outside].cpu().numpy(), actions.dff_next[outside].cpu().numpy())
         timing = self.timing
         timing["next_queries"] += n_queries
         timing["next_skipped"] += n_queries - int(searched.sum()) - int(outside.sum())
         timing["candidates"] += time.perf_counter() - start
         args = (policy_query, next_query, outside_query, inside.cpu().numpy(), outside.cpu().numpy(), next_bounds, searched)
-        return _Pending(draw, self._run(self._search, *args, extra_query))
+        return _Pending(draw, self._run(self._search, *args, extra_query, extra_skip), extra_skipped)
 
     def _undominated(
         self, next_dff: th.Tensor, inside: th.Tensor, outside: th.Tensor, next_query: CandidateQuery
@@ -241,6 +286,7 @@ class BatchDistances:
         next_bounds: np.ndarray,
         searched: np.ndarray,
         extra_query: CandidateQuery | None,
+        extra_skip: np.ndarray | None = None,
     ) -> _Distances:
         """Exact ``d(s, pi(s))``, its nearest dataset index, ``d(s', a')`` and the extra distances; timed.
 
@@ -265,7 +311,8 @@ class BatchDistances:
             d_next[outside] = constraint.query_scaled(*outside_query)[0]
         d_extra = None
         if extra_query is not None:
-            d_extra = th.as_tensor(constraint.refine(*extra_query, clip=constraint.d_max)[0], device=self.device)
+            distance = constraint.refine(*extra_query, clip=constraint.d_max, skip=extra_skip)[0]
+            d_extra = th.as_tensor(distance, device=self.device)
         self.timing["compute"] += time.perf_counter() - start
         return (
             th.as_tensor(distances[:n_policy], device=self.device),
@@ -301,6 +348,7 @@ class BatchDistances:
             extra_distances=extra_distances,
             extra_actions=pending.draw.extra_actions,
             extra_observations=pending.draw.extra_observations,
+            extra_skipped=pending.extra_skipped,
         )
 
 

@@ -65,6 +65,11 @@ class DCRL_DFG(DFFActorCritic):
     :param lambda_dual: what dual ascent on lambda (``lambda_lr > 0``) drives to zero: ``"dff"``, the mean of
         ``max_j F_j(s, pi(s))``, or ``"ood_rate"``, the batch's out-of-distribution rate minus ``lambda_ood_target``
     :param lambda_ood_target: the target out-of-distribution rate of ``lambda_dual="ood_rate"``
+    :param skip_dominated_lower_bound_queries: leave out of the search the lower-bound pairs whose cost cannot
+        exceed their DFF values (every ``F_j >= h(U)``, ``U`` the candidate bound), checked again with the
+        step's own DFF values, which searches the few that no longer hold: the loss is the same to the bit
+        (its term is ``relu(h - F_j)^2 = 0`` there either way), and most searches far from the data go
+        (docs/dcrl_dfg.md)
     :param _init_setup_model: build the networks on creation
     """
 
@@ -77,6 +82,7 @@ class DCRL_DFG(DFFActorCritic):
     cost_action_weight = 0.0
     lambda_dual = "dff"
     lambda_ood_target = 0.05
+    skip_dominated_lower_bound_queries = True  # the same training either way
 
     def __init__(
         self,
@@ -92,6 +98,7 @@ class DCRL_DFG(DFFActorCritic):
         cost_action_weight: float = 0.0,
         lambda_dual: str = "dff",
         lambda_ood_target: float = 0.05,
+        skip_dominated_lower_bound_queries: bool = True,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -116,6 +123,7 @@ class DCRL_DFG(DFFActorCritic):
         self.cost_action_weight = cost_action_weight
         self.lambda_dual = lambda_dual
         self.lambda_ood_target = lambda_ood_target
+        self.skip_dominated_lower_bound_queries = skip_dominated_lower_bound_queries
         super().__init__(policy, env, dataset=dataset, _init_setup_model=_init_setup_model, **kwargs)
 
     def learn(
@@ -138,6 +146,12 @@ class DCRL_DFG(DFFActorCritic):
         draw = draw._replace(extra_actions=self._lower_bound_actions(draw.actions.policy)[None])
         if self.dff_lower_bound_state_noise > 0.0:
             draw = draw._replace(extra_observations=self._lower_bound_states(draw.samples.observations)[None])
+        if self.skip_dominated_lower_bound_queries and self.dff_lower_bound_coef > 0.0:
+            assert draw.extra_actions is not None
+            obs = draw.samples.observations if draw.extra_observations is None else draw.extra_observations[0]
+            with th.no_grad():
+                floor = self.critic.dff(obs, draw.extra_actions[0]).min(dim=1).values
+            draw = draw._replace(extra_floor=floor[None])
         return draw
 
     def _ladder(self, n: int, scale: float, device: th.device) -> th.Tensor:
@@ -191,6 +205,8 @@ class DCRL_DFG(DFFActorCritic):
         # Critic and DFF update: the fused ensemble at the dataset pairs, its DFFs at the lower-bound pairs.
         data_values = self.critic.values(batch.observations, batch.actions)
         bound_f = self.critic.dff(bound_obs, bound_actions)
+        if batch.extra_skipped is not None and batch.extra_distances is not None:
+            bound_cost = self._search_undominated(batch, bound_obs, bound_actions, bound_f, bound_cost)
         critic_loss = F.mse_loss(data_values.q, target_q.expand_as(data_values.q)) * self.critic.n_critics
         f_loss, f_regression = dff_loss(data_values.dff, target_f, bound_f, bound_cost, self.dff_lower_bound_coef)
         self.critic.optimizer.zero_grad()
@@ -208,6 +224,22 @@ class DCRL_DFG(DFFActorCritic):
             self._actor_step(batch)
             self._update_targets()
         self.batch_distances.end_step(self._record)
+
+    def _search_undominated(
+        self, batch: TrainingBatch, obs: th.Tensor, actions: th.Tensor, bound_f: th.Tensor, bound_cost: th.Tensor
+    ) -> th.Tensor:
+        """The lower-bound costs with the exact cost of every skipped pair that the step's DFF values do not
+        dominate (some ``F_j < h(U)``), searched now; the pairs still dominated keep ``h(U)``, where the loss
+        term ``relu(h - F_j)^2`` is zero as it is at the exact ``h <= h(U)``."""
+        assert batch.extra_skipped is not None and batch.extra_distances is not None and self.batch_distances is not None
+        with th.no_grad():
+            late = batch.extra_skipped[0, :, 0] & (bound_f.min(dim=1).values < bound_cost[:, 0])
+        if not bool(late.any()):
+            return bound_cost
+        distance = self.batch_distances.search_now(obs[late], actions[late], batch.extra_distances[0][late])
+        bound_cost = bound_cost.clone()
+        bound_cost[late] = self.constraint.cost_from_distance(distance)
+        return bound_cost
 
     def _actor_step(self, batch: TrainingBatch) -> None:
         """``-(alpha / mean|Q1|) Q1 + lambda max_j F_j`` at ``pi(s)`` (+ PRDC's term, + the immediate cost), then
