@@ -27,6 +27,8 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -146,20 +148,8 @@ def main() -> None:
             rows.append(measure(data, f"synthetic {shape}", args))
             del data
     if args.out is not None:
-        args.out.write_text(
-            json.dumps(
-                {
-                    "command": "python scripts/search_growth.py "
-                    + " ".join(
-                        f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
-                        for k, v in vars(args).items()
-                        if k != "out" and v not in (None, [])
-                    ),
-                    "rows": rows,
-                },
-                indent=1,
-            )
-        )
+        command = "python " + " ".join(shlex.quote(part) for part in sys.argv)
+        args.out.write_text(json.dumps({"command": command, "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":
