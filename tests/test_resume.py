@@ -196,6 +196,35 @@ def test_a_changed_setting_starts_the_run_again(toycar_file, tmp_path):
     assert peers.read_checkpoint(cell.folder) is not None
     bs.store.start_or_resume(cell.folder, {**settings, "steps": 99})
     assert peers.read_checkpoint(cell.folder) is None
+    # Nothing measured is deleted: the previous run's files are kept aside.
+    (archive,) = (cell.folder / peers.SUPERSEDED_DIR).iterdir()
+    assert (archive / peers.CHECKPOINT_FILE).exists() and (archive / bs.store.SETTINGS_FILE).exists()
+    assert json.loads((archive / bs.store.SETTINGS_FILE).read_text()) == settings
+
+
+def test_a_default_added_at_its_legacy_value_keeps_the_run(toycar_file, tmp_path):
+    """A DCRL_DFG run started before a default existed resumes when the new default is the value the class keeps
+    for older models (it trains the same); another value, or any other change, starts the run again."""
+    config = config_for(toycar_file, ["dcrl_dfg"])
+    (cell,), _ = grid.plan_cells(config, tmp_path, None)
+    settings = bs.run_settings(config, cell.info, "dcrl_dfg", 0)
+    assert settings["defaults"]["skip_dominated_lower_bound_queries"] is True
+    older = {
+        **settings,
+        "defaults": {k: v for k, v in settings["defaults"].items() if k != "skip_dominated_lower_bound_queries"},
+    }
+    compatible = bs.store.settings_compatible
+    assert compatible(older, settings, "DCRL_DFG") and not compatible(older, settings, None)
+    # dff_lower_bound_noise's class value (0: older models) is not its default (1.0): a different run.
+    without_noise = {**settings, "defaults": {k: v for k, v in settings["defaults"].items() if k != "dff_lower_bound_noise"}}
+    assert not compatible(without_noise, settings, "DCRL_DFG")
+    assert not compatible({**older, "seed": 1}, settings, "DCRL_DFG")
+    bs.store.start_or_resume(cell.folder, older, "DCRL_DFG")
+    peers.write_checkpoint(cell.folder, 10, lambda prefix: Path(f"{prefix}.zip").write_bytes(b"x"), [], 1.0)
+    bs.store.start_or_resume(cell.folder, settings, "DCRL_DFG")
+    assert peers.read_checkpoint(cell.folder) is not None
+    peers.write_result(cell.folder, {"settings": older, "reference_scores": [0.0, 1.0]})
+    assert bs.store.is_finished(cell.folder, settings, "DCRL_DFG")
 
 
 @pytest.mark.slow

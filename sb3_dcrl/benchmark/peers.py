@@ -180,18 +180,29 @@ def write_evaluations(run_dir: str | Path, records: Sequence[dict[str, Any]]) ->
     _write_atomically(path, "".join(json.dumps(r) + "\n" for r in records))
 
 
-def reset_run(run_dir: str | Path) -> None:
-    """Remove the log and checkpoints of an unfinished run, so that a restart does not mix two partial runs."""
-    for name in (EVALUATIONS_FILE, RESULT_FILE, CHECKPOINT_FILE):
-        (Path(run_dir) / name).unlink(missing_ok=True)
-    folder = Path(run_dir) / CHECKPOINT_DIR
-    if folder.is_dir():
-        for path in folder.iterdir():
+def reset_run(run_dir: str | Path) -> Path | None:
+    """Clear a run folder for a fresh start, so that a restart does not mix two runs: its log, result,
+    settings and checkpoints move to ``superseded/<UTC time>/`` inside it (nothing measured is deleted).
+
+    :return: the folder they moved to, or ``None`` when there was nothing to move
+    """
+    run_dir = Path(run_dir)
+    names = (EVALUATIONS_FILE, RESULT_FILE, CHECKPOINT_FILE, "settings.json", CHECKPOINT_DIR)
+    present = [run_dir / name for name in names if (run_dir / name).exists()]
+    if not any(path.is_dir() or path.stat().st_size > 0 for path in present):
+        for path in present:
             path.unlink()
-        folder.rmdir()
+        return None
+    archive = run_dir / SUPERSEDED_DIR / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    archive.mkdir(parents=True, exist_ok=True)
+    for path in present:
+        os.replace(path, archive / path.name)
+    return archive
 
 
 # ---------------------------------------------------------------------------------------------- checkpoints
+#: Where :func:`reset_run` keeps what a fresh start replaced.
+SUPERSEDED_DIR = "superseded"
 #: Pointer to a run's last complete checkpoint: its step, files, training seconds and evaluations so far.
 CHECKPOINT_FILE = "checkpoint.json"
 #: Folder of the checkpoint files; each checkpoint's files share the prefix ``step<k>``.

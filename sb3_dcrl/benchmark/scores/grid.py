@@ -236,11 +236,16 @@ def plan_cells(config: ScoresConfig, out: str | Path, peer_python: str | None) -
                 if not is_in_package(algo, config) and reasons[info.label] is not None:
                     continue
                 folder = run_dir(out, config, info.label, algo, seed)
-                if is_finished(folder, run_settings(config, info, algo, seed)):
+                if is_finished(folder, run_settings(config, info, algo, seed), class_of(algo, config)):
                     finished += 1
                 else:
                     todo.append(Cell(info, algo, seed, folder))
     return todo, finished
+
+
+def class_of(algo: str, config: ScoresConfig) -> str | None:
+    """The in-package class of an algorithm, ``None`` for a d3rlpy peer."""
+    return algorithm_spec(algo, config)["class"] if is_in_package(algo, config) else None
 
 
 def run_cell(config: ScoresConfig, cell: Cell, peer_python: str | None, bar: Any = None) -> str:
@@ -258,9 +263,9 @@ def run_cell(config: ScoresConfig, cell: Cell, peer_python: str | None, bar: Any
     try:
         settings = run_settings(config, info, algo, seed)
         # Re-read under the lock: another process may have finished the run since it was planned.
-        if is_finished(folder, settings):
+        if is_finished(folder, settings, class_of(algo, config)):
             return "finished"
-        start_or_resume(folder, settings)
+        start_or_resume(folder, settings, class_of(algo, config))
         if is_in_package(algo, config):
             summary = train_in_package(config, info, algo, seed, folder, bar)
         else:

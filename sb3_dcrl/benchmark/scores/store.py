@@ -20,7 +20,8 @@ from sb3_dcrl.benchmark.scores.config import ScoresConfig, algorithm_spec, is_in
 
 #: Marks a run folder while a process trains it: two processes on one run would mix their evaluations.
 LOCK_FILE = "running.lock"
-#: The settings a run was started with; a run folder with other settings starts again from step 0.
+#: The settings a run was started with; a run folder with other settings starts again from step 0 (the old
+#: run is kept aside in ``superseded/``).
 SETTINGS_FILE = "settings.json"
 
 
@@ -76,19 +77,47 @@ def run_settings(config: ScoresConfig, dataset: Any, algo: str, seed: int) -> di
     }
 
 
-def is_finished(folder: Path, settings: dict[str, Any]) -> bool:
-    """Whether the run in ``folder`` has finished with these settings."""
+def settings_compatible(stored: dict[str, Any], current: dict[str, Any], class_name: str | None = None) -> bool:
+    """Whether a run stored with ``stored`` settings is the run that ``current`` would make.
+
+    Equal settings are; so are settings that differ only by in-package defaults added since the run
+    started, each at the value its class keeps for models saved before it existed (the class attribute
+    of that name): the stored run trained as that value trains. Any other difference is a different run.
+
+    :param class_name: the in-package class of the run (``None``: a peer, whose settings must be equal)
+    """
+    if stored == current:
+        return True
+    if class_name is None or {k: v for k, v in stored.items() if k != "defaults"} != {
+        k: v for k, v in current.items() if k != "defaults"
+    }:
+        return False
+    then, now = stored.get("defaults", {}), current.get("defaults", {})
+    if set(then) - set(now) or any(then[k] != now[k] for k in then):
+        return False
+    cls = in_package_classes()[class_name]
+    missing = object()
+    return all(getattr(cls, key, missing) == now[key] for key in set(now) - set(then))
+
+
+def is_finished(folder: Path, settings: dict[str, Any], class_name: str | None = None) -> bool:
+    """Whether the run in ``folder`` has finished with these settings (or compatible ones, :func:`settings_compatible`)."""
     done = peers.read_result(folder)
-    return done is not None and done.get("settings") == settings
+    return done is not None and settings_compatible(done.get("settings", {}), settings, class_name)
 
 
-def start_or_resume(folder: Path, settings: dict[str, Any]) -> None:
-    """Prepare a run folder: keep its checkpoint when it was started with the same settings, else clear it."""
+def start_or_resume(folder: Path, settings: dict[str, Any], class_name: str | None = None) -> None:
+    """Prepare a run folder: keep its checkpoint when it was started with the same settings (or compatible
+    ones, :func:`settings_compatible`), else start afresh, the old run kept aside
+    (:func:`~sb3_dcrl.benchmark.peers.reset_run`)."""
     path = folder / SETTINGS_FILE
-    if not path.exists() or json.loads(path.read_text()) != settings:
-        peers.reset_run(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(settings, indent=1))
+    if path.exists() and settings_compatible(json.loads(path.read_text()), settings, class_name):
+        return
+    archive = peers.reset_run(folder)
+    if archive is not None:
+        print(f"[scores] {folder}: settings changed, starting again; the previous run is kept in {archive}")
+    folder.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(settings, indent=1))
 
 
 def claim_run(folder: Path) -> int | None:
