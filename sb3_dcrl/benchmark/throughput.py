@@ -171,9 +171,9 @@ def main(args: argparse.Namespace) -> None:
                 timing = model.nn_timing
                 if timing["step"] <= 0:
                     continue  # DCRL_DFI's own training loop does not fill the step timing
-                shares.setdefault(f"{name}_nn_blocking_share", []).append(
-                    (timing["wait"] + timing["candidates"]) / timing["step"]
-                )
+                # With prefetch the worker computes the candidate bounds too: only the waits block the loop.
+                own_candidates = 0.0 if getattr(model.batch_distances, "prefetches", False) else timing["candidates"]
+                shares.setdefault(f"{name}_nn_blocking_share", []).append((timing["wait"] + own_candidates) / timing["step"])
                 shares.setdefault(f"{name}_nn_compute_share", []).append(
                     (timing["compute"] + timing["candidates"]) / timing["step"]
                 )

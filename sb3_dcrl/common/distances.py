@@ -2,9 +2,9 @@
 
 A training step needs, at its batch, the exact distance ``d(s, pi(s))`` with its nearest dataset index
 and ``d(s', a')`` at the DFF's next action. :class:`BatchDistances` computes them when the step asks;
-:class:`PrefetchingBatchDistances` queues the next batch's searches in a worker thread while the networks
-update (its actions are then those of the networks one update earlier; the distances are exact for them).
-Both bound every query by its candidates on the training device first
+:class:`PrefetchingBatchDistances` queues the next batch's candidate bounds and searches in a worker thread
+while the networks update (its actions are then those of the networks one update earlier; the distances
+are exact for them). Both bound every query by its candidates on the training device first
 (:meth:`~sb3_dcrl.common.constraint.DatasetConstraint.candidate_bounds`), can leave out the next-state
 searches whose cost cannot change the DFF target, and count the time spent (:attr:`BatchDistances.timing`).
 """
@@ -23,8 +23,9 @@ from sb3_dcrl.common.buffers import DatasetConstraintSamples
 from sb3_dcrl.common.constraint import CandidateQuery, DatasetConstraint, set_kdtree_threads
 from sb3_dcrl.common.policies import EnsembleValues
 
-#: the device tensors of a batch's search: ``d(s, pi(s))``, its nearest index, ``d(s', a')``, extra distances
-_Distances = tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None]
+#: the device tensors of a batch's search: ``d(s, pi(s))``, its nearest index, ``d(s', a')``, the extra distances
+#: and which extra pairs were left out as dominated
+_Distances = tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None, th.Tensor | None]
 
 
 #: the counters of :attr:`BatchDistances.timing`
@@ -132,7 +133,6 @@ def concat_batches(batches: Sequence[TrainingBatch]) -> TrainingBatch:
 class _Pending(NamedTuple):
     draw: BatchDraw
     distances: Future | _Distances
-    extra_skipped: th.Tensor | None = None
 
 
 class BatchDistances:
@@ -177,8 +177,9 @@ class BatchDistances:
     def end_step(self, record: Callable[[str, float], None]) -> None:
         """Count the step's time; every 100 steps, ``record`` the share of it spent on nearest neighbours.
 
-        ``time/nn_blocking_share`` is what the training loop loses (candidate bounds and waiting for the
-        search), ``time/nn_compute_share`` all nearest-neighbour work, partly overlapped when prefetching.
+        ``time/nn_blocking_share`` is what the training loop loses (waiting for the search, and the candidate
+        bounds unless prefetching, where the worker computes them), ``time/nn_compute_share`` all
+        nearest-neighbour work, partly overlapped when prefetching.
         """
         timing = self.timing
         timing["step"] += time.perf_counter() - self._step_start
@@ -186,11 +187,16 @@ class BatchDistances:
         if timing["steps"] % 100 == 0:
             last = self._timing_logged
             step = timing["step"] - last["step"]
-            blocking = timing["wait"] + timing["candidates"] - last["wait"] - last["candidates"]
+            blocking = timing["wait"] - last["wait"]
+            if not self.prefetches:  # the candidate bounds are the training loop's own work then
+                blocking += timing["candidates"] - last["candidates"]
             compute = timing["compute"] + timing["candidates"] - last["compute"] - last["candidates"]
             record("time/nn_blocking_share", blocking / step)
             record("time/nn_compute_share", compute / step)
             self._timing_logged = dict(timing)
+
+    #: whether the candidate bounds and searches run in a worker thread, beside the training loop
+    prefetches = False
 
     def close(self) -> None:
         """Drop any queued work (training stops)."""
@@ -212,7 +218,12 @@ class BatchDistances:
         return search(*args)
 
     def _submit(self, draw: BatchDraw) -> _Pending:
-        """Candidate bounds of a batch's queries (on the training device), then their exact search (:meth:`_run`)."""
+        """The batch's candidate bounds and exact search (:meth:`_bound_and_search`), run by :meth:`_run`: here,
+        or in the worker thread when prefetching."""
+        return _Pending(draw, self._run(self._bound_and_search, draw))
+
+    def _bound_and_search(self, draw: BatchDraw) -> _Distances:
+        """Candidate bounds of a batch's queries (on the training device), then their exact search."""
         start = time.perf_counter()
         constraint, samples, actions = self.constraint, draw.samples, draw.actions
         inside = samples.next_indices >= 0
@@ -254,7 +265,7 @@ class BatchDistances:
         timing["next_skipped"] += n_queries - int(searched.sum()) - int(outside.sum())
         timing["candidates"] += time.perf_counter() - start
         args = (policy_query, next_query, outside_query, inside.cpu().numpy(), outside.cpu().numpy(), next_bounds, searched)
-        return _Pending(draw, self._run(self._search, *args, extra_query, extra_skip), extra_skipped)
+        return (*self._search(*args, extra_query, extra_skip), extra_skipped)
 
     def _undominated(
         self, next_dff: th.Tensor, inside: th.Tensor, outside: th.Tensor, next_query: CandidateQuery
@@ -287,7 +298,7 @@ class BatchDistances:
         searched: np.ndarray,
         extra_query: CandidateQuery | None,
         extra_skip: np.ndarray | None = None,
-    ) -> _Distances:
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None]:
         """Exact ``d(s, pi(s))``, its nearest dataset index, ``d(s', a')`` and the extra distances; timed.
 
         ``next_bounds`` are the candidate bounds of all in-dataset next states, ``searched`` those of
@@ -326,7 +337,7 @@ class BatchDistances:
         wait_start = time.perf_counter()
         found = pending.distances.result() if isinstance(pending.distances, Future) else pending.distances
         self.timing["wait"] += time.perf_counter() - wait_start
-        d_policy, nearest, d_next, d_extra = found
+        d_policy, nearest, d_next, d_extra, extra_skipped = found
         samples, actions = pending.draw.samples, pending.draw.actions
         extra_distances = None
         if d_extra is not None:
@@ -348,16 +359,19 @@ class BatchDistances:
             extra_distances=extra_distances,
             extra_actions=pending.draw.extra_actions,
             extra_observations=pending.draw.extra_observations,
-            extra_skipped=pending.extra_skipped,
+            extra_skipped=extra_skipped,
         )
 
 
 class PrefetchingBatchDistances(BatchDistances):
-    """:class:`BatchDistances` one batch ahead: the next batch is drawn, and its exact search queued in a
-    worker thread, before the current step's networks update (the search releases the GIL).
+    """:class:`BatchDistances` one batch ahead: the next batch is drawn, and its candidate bounds and exact
+    search queued in a worker thread, before the current step's networks update (torch's kernels and the
+    KD-tree release the GIL).
 
     Takes the arguments of :class:`BatchDistances`.
     """
+
+    prefetches = True
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
