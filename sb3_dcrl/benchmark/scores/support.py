@@ -55,6 +55,7 @@ def measure_support(
 
     from sb3_dcrl.benchmark.scores.store import load_in_package
     from sb3_dcrl.common.constraint import DatasetConstraint
+    from sb3_dcrl.datasets.collect import rollout
 
     checkpoint = peers.read_checkpoint(folder)
     if checkpoint is None:
@@ -70,18 +71,9 @@ def measure_support(
     drawn = np.sort(rng.choice(len(data), size=min(states, len(data)), replace=False))
     obs = data.observations[drawn]
     distance = constraint.distance(obs, act(obs))
-    visited = []
-    for episode in range(episodes):
-        observation, _ = env.reset(seed=seed + episode)
-        done = False
-        while not done:
-            visited.append(np.asarray(observation, dtype=np.float32))
-            action = act(visited[-1][None])[0]
-            observation, _, terminated, truncated, _ = env.step(action)
-            done = terminated or truncated
-    env.close()
-    visited_obs = np.stack(visited)
-    visited_distance = constraint.distance(visited_obs, act(visited_obs))
+    # The pairs the policy visits: each episode reset with its own seed, the actions it took.
+    run = rollout(env, lambda obs, _episodes: act(obs), n_episodes=episodes, reset_seed=lambda _slot, i: seed + i)
+    visited_distance = constraint.distance(run.observations, run.actions)
     return {
         "step": checkpoint["step"],
         "epsilon": constraint.epsilon,
@@ -90,7 +82,7 @@ def measure_support(
         "states": len(drawn),
         "ood_rate_visited": float((visited_distance > constraint.epsilon).mean()),
         "mean_distance_visited": float(visited_distance.mean()),
-        "visited_pairs": len(visited_obs),
+        "visited_pairs": len(run.observations),
         "episodes": episodes,
     }
 
