@@ -87,7 +87,7 @@ def test_grid_runs_resumes_and_reports_from_stored_results(toycar_file, tmp_path
     assert "Out-of-distribution rate at the end of training" in text
     # `scores --support` measures the finished runs that lack it, and only those.
     (bs.run_dir(tmp_path, config, "toycar-tiny", "dcrl_dfg", 1) / "support.json").unlink()
-    assert grid.measure_support(config, tmp_path) == 1 and grid.measure_support(config, tmp_path) == 0
+    assert grid.measure_missing_support(config, tmp_path) == 1 and grid.measure_missing_support(config, tmp_path) == 0
     assert (tmp_path / "curves.png").stat().st_size > 1000
     rows = (tmp_path / "scores.csv").read_text().splitlines()
     assert len(rows) == 5 and rows[0].startswith("dataset,algo,label,score_mean")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from sb3_dcrl.benchmark import scores as package
 from sb3_dcrl.benchmark.scores.config import PEER_PYTHON_ENV, load_config
-from sb3_dcrl.benchmark.scores.grid import measure_support, run_scores
+from sb3_dcrl.benchmark.scores.grid import measure_missing_support, run_scores
 from sb3_dcrl.benchmark.scores.report import collect_results, write_report
 
 
@@ -53,7 +53,7 @@ def cli(argv: Sequence[str] | None = None) -> None:
     out = args.out or Path("runs") / f"scores-{config.name}"
     failures: list[str] = []
     if args.support:
-        print(f"[scores] measured the OOD rate of {measure_support(config, out)} finished run(s)")
+        print(f"[scores] measured the OOD rate of {measure_missing_support(config, out)} finished run(s)")
     if args.report_only:
         results = collect_results(out, config)
     else:

@@ -300,7 +300,7 @@ def measure_finished_run(config: ScoresConfig, cell: Cell) -> dict[str, Any] | N
         return None
 
 
-def measure_support(config: ScoresConfig, out: str | Path) -> int:
+def measure_missing_support(config: ScoresConfig, out: str | Path) -> int:
     """Measure every finished in-package run of ``config`` in ``out`` that has no measurement yet; returns how many."""
     from sb3_dcrl.benchmark.scores.support import read_support
 

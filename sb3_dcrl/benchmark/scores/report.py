@@ -20,7 +20,7 @@ from sb3_dcrl.benchmark.scores.config import (
     dataset_label,
     is_in_package,
 )
-from sb3_dcrl.benchmark.scores.store import constructor_defaults, in_package_classes
+from sb3_dcrl.benchmark.scores.store import constructor_defaults, is_legacy_default
 from sb3_dcrl.benchmark.scores.support import SUPPORT_EPISODES, read_support
 
 
@@ -255,8 +255,7 @@ def stale_defaults(results: Sequence[dict[str, Any]], config: ScoresConfig | Non
         then = result.get("defaults", {})
         changed = [f"{k} = {then[k]!r} (now {v!r})" for k, v in now.items() if k in then and then[k] != v]
         # A default added since, at the value its class keeps for older models, changes nothing (store.settings_compatible).
-        legacy = in_package_classes()[class_name]
-        missing = [k for k in now if k not in then and getattr(legacy, k, None) != now[k]]
+        missing = [k for k in now if k not in then and not is_legacy_default(class_name, k, now[k])]
         if missing:
             shown = ", ".join(missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
             changed.append(f"not recorded: {shown}")

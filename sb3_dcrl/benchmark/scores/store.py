@@ -95,9 +95,14 @@ def settings_compatible(stored: dict[str, Any], current: dict[str, Any], class_n
     then, now = stored.get("defaults", {}), current.get("defaults", {})
     if set(then) - set(now) or any(then[k] != now[k] for k in then):
         return False
-    cls = in_package_classes()[class_name]
+    return all(is_legacy_default(class_name, key, now[key]) for key in set(now) - set(then))
+
+
+def is_legacy_default(class_name: str, name: str, value: Any) -> bool:
+    """Whether ``value`` of the argument ``name`` is what the class keeps for models saved before the argument
+    existed (its class attribute of that name): a run started then trained as this value trains."""
     missing = object()
-    return all(getattr(cls, key, missing) == now[key] for key in set(now) - set(then))
+    return getattr(in_package_classes()[class_name], name, missing) == value
 
 
 def is_finished(folder: Path, settings: dict[str, Any], class_name: str | None = None) -> bool:
