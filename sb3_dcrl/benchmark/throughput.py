@@ -171,12 +171,10 @@ def main(args: argparse.Namespace) -> None:
                 timing = model.nn_timing
                 if timing["step"] <= 0:
                     continue  # DCRL_DFI's own training loop does not fill the step timing
-                # With prefetch the worker computes the candidate bounds too: only the waits block the loop.
-                own_candidates = 0.0 if getattr(model.batch_distances, "prefetches", False) else timing["candidates"]
-                shares.setdefault(f"{name}_nn_blocking_share", []).append((timing["wait"] + own_candidates) / timing["step"])
-                shares.setdefault(f"{name}_nn_compute_share", []).append(
-                    (timing["compute"] + timing["candidates"]) / timing["step"]
-                )
+                distances = model.batch_distances
+                assert distances is not None
+                shares.setdefault(f"{name}_nn_blocking_share", []).append(distances.blocking_seconds(timing) / timing["step"])
+                shares.setdefault(f"{name}_nn_compute_share", []).append(distances.nn_seconds(timing) / timing["step"])
                 # Next-state searches left out because their cost could not change the DFF target.
                 shares.setdefault(f"{name}_next_skipped_fraction", []).append(
                     timing["next_skipped"] / max(1.0, timing["next_queries"])

@@ -187,13 +187,19 @@ class BatchDistances:
         if timing["steps"] % 100 == 0:
             last = self._timing_logged
             step = timing["step"] - last["step"]
-            blocking = timing["wait"] - last["wait"]
-            if not self.prefetches:  # the candidate bounds are the training loop's own work then
-                blocking += timing["candidates"] - last["candidates"]
-            compute = timing["compute"] + timing["candidates"] - last["compute"] - last["candidates"]
-            record("time/nn_blocking_share", blocking / step)
-            record("time/nn_compute_share", compute / step)
+            record("time/nn_blocking_share", (self.blocking_seconds(timing) - self.blocking_seconds(last)) / step)
+            record("time/nn_compute_share", (self.nn_seconds(timing) - self.nn_seconds(last)) / step)
             self._timing_logged = dict(timing)
+
+    def blocking_seconds(self, timing: dict[str, float]) -> float:
+        """Seconds of :attr:`timing` (or a copy of it) that the training loop lost to nearest neighbours: its
+        waits, and the candidate bounds unless prefetching, where the worker computes them."""
+        return timing["wait"] + (0.0 if self.prefetches else timing["candidates"])
+
+    @staticmethod
+    def nn_seconds(timing: dict[str, float]) -> float:
+        """Seconds of :attr:`timing` (or a copy of it) of all nearest-neighbour work, overlapped or not."""
+        return timing["compute"] + timing["candidates"]
 
     #: whether the candidate bounds and searches run in a worker thread, beside the training loop
     prefetches = False
@@ -255,10 +261,9 @@ class BatchDistances:
                 # Dominated: every DFF member already at least the largest cost the pair can have, h(U); its
                 # lower-bound loss term is zero whatever the exact distance (the step checks with its own DFF).
                 top = constraint.cost_from_distance(th.as_tensor(np.minimum(extra_query.bound, constraint.d_max)))
-                skip = (draw.extra_floor.flatten().cpu() >= top).numpy() & ~extra_query.certified
-                self.timing["extra_skipped"] += int(skip.sum())
-                extra_skip = skip
-                extra_skipped = th.as_tensor(skip, device=self.device).reshape(k, -1, 1)
+                extra_skip = (draw.extra_floor.flatten().cpu() >= top).numpy() & ~extra_query.certified
+                self.timing["extra_skipped"] += int(extra_skip.sum())
+                extra_skipped = th.as_tensor(extra_skip, device=self.device).reshape(k, -1, 1)
         outside_query = (samples.next_observations[outside].cpu().numpy(), actions.dff_next[outside].cpu().numpy())
         timing = self.timing
         timing["next_queries"] += n_queries
