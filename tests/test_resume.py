@@ -202,6 +202,41 @@ def test_a_changed_setting_starts_the_run_again(toycar_file, tmp_path):
     assert json.loads((archive / bs.store.SETTINGS_FILE).read_text()) == settings
 
 
+def test_a_fresh_peer_start_keeps_the_settings_the_grid_wrote(toycar_file, tmp_path):
+    """The peer runner clears the folder at a fresh start, after the grid wrote the run's settings: those stay,
+    else the next resume would take the run for a changed one and start it again (it did, at 25k steps)."""
+    config = config_for(toycar_file, ["bc"])
+    (cell,), _ = grid.plan_cells(config, tmp_path, None)
+    settings = bs.run_settings(config, cell.info, "bc", 0)
+    bs.store.start_or_resume(cell.folder, settings)
+    (cell.folder / peers.EVALUATIONS_FILE).write_text('{"step": 5}\n')
+    archive = peers.reset_run(cell.folder, keep_settings=True)
+    assert archive is not None and (archive / peers.EVALUATIONS_FILE).exists()
+    assert json.loads((cell.folder / bs.store.SETTINGS_FILE).read_text()) == settings
+    peers.write_checkpoint(cell.folder, 10, lambda prefix: Path(f"{prefix}.d3rlpy.pt").write_bytes(b"x"), [], 1.0)
+    bs.store.start_or_resume(cell.folder, settings)
+    assert peers.read_checkpoint(cell.folder)["step"] == 10
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("SB3_DCRL_PEER_PYTHON"), reason="needs a d3rlpy Python (SB3_DCRL_PEER_PYTHON)")
+def test_a_real_peer_run_started_by_the_grid_resumes(tmp_path):
+    """The d3rlpy runner itself, in its own Python: a run the grid started keeps its settings and checkpoint."""
+    from sb3_dcrl.datasets import make_dataset
+    from sb3_dcrl.datasets.loaders import save_hdf5
+
+    path = tmp_path / "hopper-tiny.hdf5"
+    save_hdf5(make_dataset("Hopper-v5", "random", n_transitions=400, seed=0, progress_bar=False), path)
+    config = config_for(path, ["iql"], steps=20, envs={str(path): "Hopper-v5"})
+    (cell,), _ = grid.plan_cells(config, tmp_path / "out", os.environ["SB3_DCRL_PEER_PYTHON"])
+    settings = bs.run_settings(config, cell.info, "iql", 0)
+    bs.store.start_or_resume(cell.folder, settings)
+    bs.train_peer(config, cell.info, "iql", 0, cell.folder, os.environ["SB3_DCRL_PEER_PYTHON"])
+    assert json.loads((cell.folder / bs.store.SETTINGS_FILE).read_text()) == settings
+    bs.store.start_or_resume(cell.folder, settings)
+    assert peers.read_checkpoint(cell.folder)["step"] == 20
+
+
 def test_a_default_added_at_its_legacy_value_keeps_the_run(toycar_file, tmp_path):
     """A DCRL_DFG run started before a default existed resumes when the new default is the value the class keeps
     for older models (it trains the same); another value, or any other change, starts the run again."""

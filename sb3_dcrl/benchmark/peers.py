@@ -180,14 +180,16 @@ def write_evaluations(run_dir: str | Path, records: Sequence[dict[str, Any]]) ->
     _write_atomically(path, "".join(json.dumps(r) + "\n" for r in records))
 
 
-def reset_run(run_dir: str | Path) -> Path | None:
+def reset_run(run_dir: str | Path, keep_settings: bool = False) -> Path | None:
     """Clear a run folder for a fresh start, so that a restart does not mix two runs: its log, result,
     settings and checkpoints move to ``superseded/<UTC time>/`` inside it (nothing measured is deleted).
 
+    :param keep_settings: leave ``settings.json`` in place: the caller (the scores grid) has just written it
+        for the run about to start, and without it the next resume would take the run for a changed one
     :return: the folder they moved to, or ``None`` when there was nothing to move
     """
     run_dir = Path(run_dir)
-    names = (EVALUATIONS_FILE, RESULT_FILE, CHECKPOINT_FILE, "settings.json", CHECKPOINT_DIR)
+    names = (EVALUATIONS_FILE, RESULT_FILE, CHECKPOINT_FILE, CHECKPOINT_DIR) + (() if keep_settings else ("settings.json",))
     present = [run_dir / name for name in names if (run_dir / name).exists()]
     if not any(path.is_dir() or path.stat().st_size > 0 for path in present):
         for path in present:
@@ -408,7 +410,7 @@ def train_peer(
         write_evaluations(out, evaluations)
         print(f"resuming {algo} seed {seed} at step {done}", file=sys.stderr, flush=True)
     else:
-        reset_run(out)
+        reset_run(out, keep_settings=True)
     start = time.perf_counter()
 
     def predict(obs: np.ndarray) -> np.ndarray:
