@@ -317,3 +317,46 @@ def test_the_torch_search_runs_on_the_model_device(pendulum_data, pendulum_env) 
     np.testing.assert_allclose(a.extra_distances[0, :, 0].numpy(), expected, rtol=1e-5, atol=1e-6)
     on_device.learn(20)
     assert all(th.isfinite(p).all() for p in on_device.policy.parameters())
+
+
+def test_the_prdc_ablation_without_dff_networks_trains_the_same_actor_and_q(pendulum_data, pendulum_env) -> None:
+    """With lambda = 0 the actor never reads the DFF: dropping its networks (n_feasibility=0) leaves the actor and
+    the Q-networks' training as it was, to rounding (the fused ensemble's kernels round differently with other
+    members beside: rescaling the unused DFF members moves them as much), and leaves out every next-state search."""
+    ablation = {"lambda_init": 0.0, "nn_action_weight": 1.0, "prefetch": False, "seed": 0, "batch_size": 64}
+    ablation.update(dff_lower_bound_noise=0.0, dff_lower_bound_state_noise=0.0)  # no sampling: the same random draws
+
+    def make(n_feasibility: int) -> DCRL_DFG:
+        policy_kwargs = {"net_arch": [32, 32], "n_feasibility": n_feasibility}
+        return DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs=policy_kwargs, **ablation)
+
+    def gap(model: DCRL_DFG, reference: DCRL_DFG) -> float:
+        """Largest difference of the actor and Q parameters (the first two ensemble members)."""
+        other = reference.policy.state_dict()
+        return max(
+            (value[:2] - other[name][:2] if "ensemble" in name else value - other[name]).abs().max().item()
+            for name, value in model.policy.state_dict().items()
+        )
+
+    def train(steps: int) -> tuple[float, float, DCRL_DFG]:
+        without, with_dff, rescaled = make(0), make(2), make(2)
+        start = without.policy.state_dict()  # the same start: its actor and Q members, the DFFs kept
+        for model, dff_scale in ((with_dff, 1.0), (rescaled, 1.5)):
+            state = model.policy.state_dict()
+            for name, value in start.items():
+                state[name] = th.cat([value, dff_scale * state[name][2:]]) if "ensemble" in name else value.clone()
+            model.policy.load_state_dict(state)
+        for model in (without, with_dff, rescaled):
+            model.critic.optimizer = th.optim.Adam(model.critic.parameters(), lr=model.lr_schedule(1.0))
+            model.learn(steps)
+        return gap(without, with_dff), gap(rescaled, with_dff), without
+
+    dropped, rescaled, without = train(1)
+    assert dropped < 1e-6
+    dropped, rescaled, without = train(200)
+    assert 0.0 < rescaled and dropped < 5 * rescaled and dropped < 0.05
+    assert not without.trains_dff and without.nn_timing["next_queries"] == 0
+    with pytest.raises(ValueError, match="no DFF"):
+        without.feasibility(pendulum_data.observations[:3], pendulum_data.actions[:3])
+    with pytest.raises(ValueError, match="lambda_init=0"):
+        DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs={"n_feasibility": 0})

@@ -186,3 +186,45 @@ def test_leaving_out_dominated_lower_bound_searches_trains_the_same_networks(pen
             strict=True,
         )
         assert all(th.equal(a[key], b[key]) for a, b in states for key in a), variant
+
+
+def test_a_lower_bound_every_second_step_weighs_it_twice(pendulum_data, pendulum_env, monkeypatch):
+    """dff_lower_bound_freq=2: every other batch carries the sampled pairs, and its loss term is twice the
+    coefficient; the other batches have no lower-bound term at all, with prefetch or without."""
+    from sb3_dcrl.dcrl_dfg import dcrl_dfg as module
+
+    seen = []
+
+    def recording(feasibility, target, bound_f, bound_cost, coef):
+        seen.append(coef)
+        return dff_loss(feasibility, target, bound_f, bound_cost, coef)
+
+    monkeypatch.setattr(module, "dff_loss", recording)
+    kwargs = {**SMALL, "dff_lower_bound_noise": 1.0, "dff_lower_bound_state_noise": 1.0, "dff_lower_bound_coef": 0.5}
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_freq=2, **kwargs)
+    carried = [model.batch_distances.next_batch(64).extra_actions is not None for _ in range(4)]
+    assert carried == [True, False, True, False]
+    model._lower_bound_draws = 0
+    model.learn(6)
+    assert seen == [1.0, 0.0, 1.0, 0.0, 1.0, 0.0]
+    # Weighted twice on half the batches: by hand, the term is 2 c mean(relu(h - F)^2) n on a carrying batch.
+    cost, bound_f = th.tensor([[0.3], [-0.1]]), th.tensor([[0.1, 0.2], [0.0, 0.0]])
+    data_f, target = th.zeros(2, 2), th.zeros(2, 1)
+    total, _ = dff_loss(data_f, target, bound_f, cost, 2 * 0.5)
+    assert total.item() == pytest.approx(1.0 * ((0.2**2 + 0.1**2) / 4) * 2, rel=1e-6)
+    # With prefetch the batches are drawn one step ahead, in the same order: the same alternation.
+    seen.clear()
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_freq=2, **{**kwargs, "prefetch": True})
+    model.learn(6)
+    assert seen == [1.0, 0.0, 1.0, 0.0, 1.0, 0.0]
+    with pytest.raises(ValueError, match="dff_lower_bound_freq"):
+        DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_freq=0)
+    with pytest.raises(ValueError, match="sampled"):
+        DCRL_DFG(
+            "MlpPolicy",
+            pendulum_env,
+            dataset=pendulum_data,
+            dff_lower_bound_freq=2,
+            dff_lower_bound_noise=0.0,
+            dff_lower_bound_state_noise=0.0,
+        )

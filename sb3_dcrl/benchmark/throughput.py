@@ -46,6 +46,22 @@ def fill_replay_buffer(buffer: ReplayBuffer, data: OfflineDataset) -> None:
     buffer.pos, buffer.full = n % buffer.buffer_size, n >= buffer.buffer_size
 
 
+def parse_variant(text: str) -> tuple[str, dict]:
+    """``NAME=JSON`` of ``--variant`` as ``(name, kwargs)``."""
+    name, sep, arguments = text.partition("=")
+    if not sep or not name.isidentifier():
+        raise argparse.ArgumentTypeError(f"expected NAME=JSON with NAME an identifier, got {text!r}")
+    kwargs = json.loads(arguments)
+    if not isinstance(kwargs, dict):
+        raise argparse.ArgumentTypeError(f"the arguments of variant {name!r} must be a JSON object, got {arguments!r}")
+    return name, kwargs
+
+
+def variant_kwargs(base: dict, extra: dict) -> dict:
+    """``extra`` over ``base``, their ``policy_kwargs`` merged."""
+    return {**base, **extra, "policy_kwargs": {**base.get("policy_kwargs", {}), **extra.get("policy_kwargs", {})}}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", required=True, help="dataset spec (path, registered name, minari:<id>)")
     parser.add_argument("--env", required=True, help="gymnasium env id matching the dataset")
@@ -63,6 +79,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also measure DCRL_DFG leaving out the dominated next-state searches (skip_dominated_next_queries=True)",
     )
     parser.add_argument("--model-kwargs", type=json.loads, default={}, help="JSON dict of extra DCRL_DFG arguments")
+    parser.add_argument(
+        "--variant",
+        type=parse_variant,
+        action="append",
+        default=[],
+        metavar="NAME=JSON",
+        help="also measure a DCRL_DFG variant: its arguments over --model-kwargs (policy_kwargs merged), e.g. "
+        '\'one_dff={"policy_kwargs": {"n_feasibility": 1}}\'; repeatable. --init-model applies to a variant '
+        "whose networks have the trained model's shapes, else it starts fresh (said in the output)",
+    )
     parser.add_argument(
         "--init-model",
         type=Path,
@@ -106,16 +132,25 @@ def main(args: argparse.Namespace) -> None:
     if args.skip:
         skip = {**kwargs, "skip_dominated_next_queries": True}
         variants["skip"] = DCRL_DFG("MlpPolicy", env, dataset=data, prefetch=True, **skip)  # type: ignore[arg-type]
+    for name, extra in args.variant:
+        if name in variants or name in ("td3", "dfi"):
+            raise ValueError(f"variant name {name!r} is taken")
+        variants[name] = DCRL_DFG("MlpPolicy", env, dataset=data, **variant_kwargs({**kwargs, "prefetch": True}, extra))  # type: ignore[arg-type]
     if args.dfi:
         from sb3_dcrl import DCRL_DFI
 
         dfi_kwargs = {"dynamics_fit_kwargs": {"max_epochs": args.dfi_dynamics_epochs}}
         variants["dfi"] = DCRL_DFI("MlpPolicy", env, dataset=data, **kwargs, **dfi_kwargs)  # type: ignore[arg-type]
+    started_fresh = []
     for name, model in variants.items():
         model.set_logger(configure(None, []))
         if args.init_model is not None and name != "dfi":
             # Networks and optimiser states of the trained model; the dataset and its constraint stay.
-            model.set_parameters(str(args.init_model), exact_match=True)
+            try:
+                model.set_parameters(str(args.init_model), exact_match=True)
+            except RuntimeError:  # other network shapes (e.g. one DFF): only a fresh start is possible
+                started_fresh.append(name)
+                print(f"variant {name}: its networks do not fit {args.init_model}; it starts fresh")
 
     td3 = TD3("MlpPolicy", env, buffer_size=len(data), batch_size=256, policy_kwargs={"net_arch": [256, 256]}, seed=0)
     assert td3.replay_buffer is not None
@@ -138,6 +173,8 @@ def main(args: argparse.Namespace) -> None:
         "candidate_lists_seconds": variants["prefetch"].constraint.setup_seconds,
         "model_kwargs": args.model_kwargs,
         "init_model": None if args.init_model is None else str(args.init_model),
+        "variants": dict(args.variant),
+        "started_fresh": started_fresh,
         "rss_mib": {
             "start": rss_start,
             "after_dataset": rss_data,

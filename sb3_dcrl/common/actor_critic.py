@@ -175,7 +175,15 @@ class DFFActorCritic(OfflineAlgorithm):
         self.epsilon_ = constraint.epsilon
         self._end_training()
         distances_class = PrefetchingBatchDistances if self.prefetch else BatchDistances
-        self.batch_distances = distances_class(constraint, self._draw, self.device, self.skip_dominated_next_queries)
+        self.batch_distances = distances_class(
+            constraint, self._draw, self.device, self.skip_dominated_next_queries, next_distances=self.trains_dff
+        )
+
+    @property
+    def trains_dff(self) -> bool:
+        """Whether the critic has DFF networks (``policy_kwargs["n_feasibility"] > 0``); DCRL_DFG's PRDC ablation
+        may go without, as its actor does not read them."""
+        return int(self.policy_kwargs.get("n_feasibility", 1)) > 0
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "batch_distances"]
@@ -188,6 +196,7 @@ class DFFActorCritic(OfflineAlgorithm):
     def feasibility(self, obs: np.ndarray, actions: np.ndarray, level: int = 1) -> np.ndarray:
         """DFF value ``max_j F_j(s, a)`` of each pair (actions in the env's units): ``<= 0`` means inside the
         tolerance ``level`` (1: epsilon; DCRL_DFI's 2: epsilon2). Works on a loaded model without its dataset."""
+        self._check_has_dff()
         obs_t = self._obs_tensor(obs)
         actions_t = self._scaled_action_tensor(actions, len(obs_t))
         with th.no_grad():
@@ -196,10 +205,18 @@ class DFFActorCritic(OfflineAlgorithm):
 
     def state_feasibility(self, obs: np.ndarray, level: int = 1) -> np.ndarray:
         """State view ``C(s) = max_j F_j(s, pi(s))`` at tolerance ``level``; the feasible zone is ``{s : C(s) <= 0}``."""
+        self._check_has_dff()
         obs_t = self._obs_tensor(obs)
         with th.no_grad():
             values = self.policy.critic.dff(obs_t, self.actor(obs_t), self._level(level))
         return values.max(dim=1).values.cpu().numpy()
+
+    def _check_has_dff(self) -> None:
+        if not self.trains_dff:
+            raise ValueError(
+                "This model has no DFF (policy_kwargs n_feasibility=0), so no feasibility values: train it with "
+                "DFF networks, or measure out-of-distribution pairs by exact distance (model.constraint.distance)."
+            )
 
     def _level(self, level: int) -> int | None:
         """The critic's DFF level for a tolerance level: ``None`` (all DFFs) when there is one level."""

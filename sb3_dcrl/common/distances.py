@@ -144,6 +144,8 @@ class BatchDistances:
     :param device: device of the distance tensors
     :param skip_dominated_next_queries: leave out the search of a next-state query whose cost cannot change
         the DFF target (its candidate bound stands in for the distance: the targets are the same)
+    :param next_distances: search ``d(s', a')``, which only the DFF target reads; ``False`` (a model without a
+        DFF) leaves every next-state query out and gives ``d_max``
     """
 
     def __init__(
@@ -152,11 +154,13 @@ class BatchDistances:
         draw: Callable[[int, bool], BatchDraw],
         device: th.device,
         skip_dominated_next_queries: bool = False,
+        next_distances: bool = True,
     ) -> None:
         self.constraint = constraint
         self.draw = draw
         self.device = device
         self.skip_dominated_next_queries = skip_dominated_next_queries
+        self.next_distances = next_distances
         self._step_start = time.perf_counter()
         self.reset_timing()
 
@@ -233,11 +237,13 @@ class BatchDistances:
         start = time.perf_counter()
         constraint, samples, actions = self.constraint, draw.samples, draw.actions
         inside = samples.next_indices >= 0
+        if not self.next_distances:
+            inside = th.zeros_like(inside)  # no DFF target to read d(s', a'): no next-state query
         policy_query = constraint.candidate_bounds(samples.indices, actions.policy)
         next_query = constraint.candidate_bounds(samples.next_indices[inside], actions.dff_next[inside])
         # Next states that are not dataset states (episode ends) need a full query, except true
         # terminations, whose next state is never bootstrapped from.
-        outside = (~inside) & (samples.dones[:, 0] < 0.5)
+        outside = (~inside) & (samples.dones[:, 0] < 0.5) & self.next_distances
         n_queries = int(inside.sum()) + int(outside.sum())
         next_bounds = next_query.bound  # the filtering below makes new arrays
         searched = np.ones(len(next_bounds), dtype=bool)

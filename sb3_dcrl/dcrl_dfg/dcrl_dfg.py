@@ -70,6 +70,10 @@ class DCRL_DFG(DFFActorCritic):
         step's own DFF values, which searches the few that no longer hold: the loss is the same to the bit
         (its term is ``relu(h - F_j)^2 = 0`` there either way), and most searches far from the data go
         (docs/dcrl_dfg.md)
+    :param dff_lower_bound_freq: enforce the sampled lower bound on one step in this many (1: every step), its
+        term weighted this many times more there, so that the objective is the same on average: fewer DFF passes
+        and searches per step, to trade against the DFF's quality (needs the sampled lower bound; measured:
+        docs/dcrl_dfg.md)
     :param _init_setup_model: build the networks on creation
     """
 
@@ -83,6 +87,9 @@ class DCRL_DFG(DFFActorCritic):
     lambda_dual = "dff"
     lambda_ood_target = 0.05
     skip_dominated_lower_bound_queries = True  # the same training either way
+    dff_lower_bound_freq = 1
+    #: lower-bound draws so far, whose count decides which batches carry the lower bound (dff_lower_bound_freq)
+    _lower_bound_draws = 0
 
     def __init__(
         self,
@@ -99,6 +106,7 @@ class DCRL_DFG(DFFActorCritic):
         lambda_dual: str = "dff",
         lambda_ood_target: float = 0.05,
         skip_dominated_lower_bound_queries: bool = True,
+        dff_lower_bound_freq: int = 1,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -114,6 +122,19 @@ class DCRL_DFG(DFFActorCritic):
                 f"cost_action_weight must be >= 0 and lambda_dual 'dff' or 'ood_rate', got {cost_action_weight}, "
                 f"{lambda_dual!r}."
             )
+        sampled_bound = max(dff_lower_bound_noise, dff_lower_bound_uniform, dff_lower_bound_state_noise) > 0.0
+        if dff_lower_bound_freq < 1 or (dff_lower_bound_freq > 1 and not sampled_bound):
+            raise ValueError(
+                f"dff_lower_bound_freq must be >= 1, and 1 unless the lower bound is sampled (dff_lower_bound_noise, "
+                f"dff_lower_bound_uniform or dff_lower_bound_state_noise > 0), got {dff_lower_bound_freq}."
+            )
+        n_feasibility = (kwargs.get("policy_kwargs") or {}).get("n_feasibility")
+        if n_feasibility == 0 and (kwargs.get("lambda_init", 1.0) != 0.0 or kwargs.get("lambda_lr", 0.0) != 0.0):
+            raise ValueError(
+                "A DCRL_DFG without DFF networks (policy_kwargs n_feasibility=0) has no DFF term: it needs "
+                f"lambda_init=0 and lambda_lr=0 (the PRDC ablation), got {kwargs.get('lambda_init', 1.0)} and "
+                f"{kwargs.get('lambda_lr', 0.0)}."
+            )
         self.nn_action_weight = nn_action_weight
         self.skip_dominated_next_queries = skip_dominated_next_queries
         self.dff_lower_bound_noise = dff_lower_bound_noise
@@ -124,6 +145,8 @@ class DCRL_DFG(DFFActorCritic):
         self.lambda_dual = lambda_dual
         self.lambda_ood_target = lambda_ood_target
         self.skip_dominated_lower_bound_queries = skip_dominated_lower_bound_queries
+        self.dff_lower_bound_freq = dff_lower_bound_freq
+        self._lower_bound_draws = 0
         super().__init__(policy, env, dataset=dataset, _init_setup_model=_init_setup_model, **kwargs)
 
     def learn(
@@ -141,8 +164,13 @@ class DCRL_DFG(DFFActorCritic):
         """The base's batch, plus the sampled lower-bound actions and states, if any (their exact distances are
         searched with the batch's)."""
         draw = super()._draw(batch_size, with_target_values)
+        if not self.trains_dff:
+            return draw  # no DFF, no lower bound
         if max(self.dff_lower_bound_noise, self.dff_lower_bound_uniform, self.dff_lower_bound_state_noise) == 0.0:
             return draw  # the lower bound at pi(s), whose distance the batch has
+        self._lower_bound_draws += 1
+        if (self._lower_bound_draws - 1) % self.dff_lower_bound_freq:
+            return draw  # a batch without the lower bound (no extra actions: see _train_step)
         draw = draw._replace(extra_actions=self._lower_bound_actions(draw.actions.policy)[None])
         if self.dff_lower_bound_state_noise > 0.0:
             draw = draw._replace(extra_observations=self._lower_bound_states(draw.samples.observations)[None])
@@ -191,31 +219,39 @@ class DCRL_DFG(DFFActorCritic):
                 next_values = self._target_values(batch.next_observations, batch.next_actions, batch.dff_next_actions)
             next_q = next_values.q.min(dim=1, keepdim=True).values
             target_q = batch.rewards + (1.0 - batch.dones) * self.gamma * next_q
-            target_f = reachability_target(
-                cost(batch.distances), cost(batch.next_distances), next_values.dff, batch.dones, self.dff_gamma
-            )
             policy_cost = cost(batch.policy_distances)
-            # The lower bound F >= h at pi(s), or at the sampled actions around it, each with its exact cost.
-            bound_obs, bound_actions, bound_cost = batch.observations, batch.policy_actions, policy_cost
-            if batch.extra_actions is not None and batch.extra_distances is not None:
-                bound_actions, bound_cost = batch.extra_actions[0], cost(batch.extra_distances[0])
-            if batch.extra_observations is not None:
-                bound_obs = batch.extra_observations[0]
+            if self.trains_dff:
+                target_f = reachability_target(
+                    cost(batch.distances), cost(batch.next_distances), next_values.dff, batch.dones, self.dff_gamma
+                )
+                # The lower bound F >= h at pi(s), or at the sampled actions around it, each with its exact cost.
+                bound_obs, bound_actions, bound_cost = batch.observations, batch.policy_actions, policy_cost
+                if batch.extra_actions is not None and batch.extra_distances is not None:
+                    bound_actions, bound_cost = batch.extra_actions[0], cost(batch.extra_distances[0])
+                if batch.extra_observations is not None:
+                    bound_obs = batch.extra_observations[0]
+                # One batch in dff_lower_bound_freq carries the sampled bound, weighted that many times.
+                bound_coef = self.dff_lower_bound_coef * self.dff_lower_bound_freq
+                if self.dff_lower_bound_freq > 1 and batch.extra_actions is None:
+                    bound_coef = 0.0
 
         # Critic and DFF update: the fused ensemble at the dataset pairs, its DFFs at the lower-bound pairs.
         data_values = self.critic.values(batch.observations, batch.actions)
-        bound_f = self.critic.dff(bound_obs, bound_actions)
-        if batch.extra_skipped is not None and batch.extra_distances is not None:
-            bound_cost = self._search_undominated(batch, bound_obs, bound_actions, bound_f, bound_cost)
         critic_loss = F.mse_loss(data_values.q, target_q.expand_as(data_values.q)) * self.critic.n_critics
-        f_loss, f_regression = dff_loss(data_values.dff, target_f, bound_f, bound_cost, self.dff_lower_bound_coef)
+        loss = critic_loss
+        if self.trains_dff:
+            bound_f = self.critic.dff(bound_obs, bound_actions) if bound_coef > 0.0 else bound_cost  # (unused at 0)
+            if batch.extra_skipped is not None and batch.extra_distances is not None:
+                bound_cost = self._search_undominated(batch, bound_obs, bound_actions, bound_f, bound_cost)
+            f_loss, f_regression = dff_loss(data_values.dff, target_f, bound_f, bound_cost, bound_coef)
+            loss = critic_loss + f_loss
+            self._record("train/dff_loss", f_loss.item())
+            self._record("train/dff_regression_loss", f_regression.item())
         self.critic.optimizer.zero_grad()
-        (critic_loss + f_loss).backward()
+        loss.backward()
         self.critic.optimizer.step()
 
         self._record("train/critic_loss", critic_loss.item())
-        self._record("train/dff_loss", f_loss.item())
-        self._record("train/dff_regression_loss", f_regression.item())
         self._record("train/mean_distance", batch.policy_distances.mean().item())
         self._record("train/ood_rate", (policy_cost > 0).float().mean().item())
 
@@ -245,8 +281,14 @@ class DCRL_DFG(DFFActorCritic):
         """``-(alpha / mean|Q1|) Q1 + lambda max_j F_j`` at ``pi(s)`` (+ PRDC's term, + the immediate cost), then
         dual ascent on lambda."""
         actions = self.actor(batch.observations)
-        q1, f_values = self.critic.q1_and_dff(batch.observations, actions)  # Q2 .. Qn take no part
-        f_max = f_values.max(dim=1).values
+        if self.trains_dff:
+            q1, f_values = self.critic.q1_and_dff(batch.observations, actions)  # Q2 .. Qn take no part
+            f_max = f_values.max(dim=1).values
+        else:  # the PRDC ablation without DFF networks: its lambda is 0
+            q1, f_max = (
+                self.critic.q1_forward(batch.observations, actions)[:, 0],
+                th.zeros(len(actions), device=actions.device),
+            )
         q_weight = self.alpha / q1.abs().mean().detach().clamp(min=1e-6)
         f_term = f_max.mean()
         if self.dff_term_normalized:

@@ -18,11 +18,12 @@ CONFIG_DIR = Path(__file__).parent.parent / "configs"
 IN_PACKAGE_ALGORITHMS: dict[str, dict[str, Any]] = {
     "dcrl_dfg": {"label": "DCRL-DFG", "class": "DCRL_DFG", "kwargs": {}},
     "dcrl_dfi": {"label": "DCRL-DFI", "class": "DCRL_DFI", "kwargs": {}},
-    # lambda = 0 and the nearest-neighbour action term on is PRDC inside DCRL_DFG (docs/design.md).
+    # lambda = 0 and the nearest-neighbour action term on is PRDC inside DCRL_DFG (docs/design.md). Its actor
+    # never reads a DFF, so it trains none (n_feasibility=0): the same actor and Q training, at half the cost.
     "prdc_ablation": {
         "label": "PRDC ablation (DCRL-DFG, λ = 0, NN action)",
         "class": "DCRL_DFG",
-        "kwargs": {"lambda_init": 0.0, "lambda_lr": 0.0, "nn_action_weight": 1.0},
+        "kwargs": {"lambda_init": 0.0, "lambda_lr": 0.0, "nn_action_weight": 1.0, "policy_kwargs": {"n_feasibility": 0}},
     },
     "bc": {"label": "BC", "class": "BehaviorCloning", "kwargs": {}},
 }
