@@ -48,7 +48,8 @@ def main() -> None:
     )
     obs, actions = visited.observations, visited.actions
     distance, epsilon = model.constraint.distance(obs, actions), float(model.epsilon_)
-    feasibility = model.feasibility(obs, actions)
+    # A model without DFF (the PRDC ablation) gives the distances only.
+    feasibility = model.feasibility(obs, actions) if model.trains_dff else np.full(len(obs), np.nan)
     inside, outside = distance <= epsilon, distance > 2 * epsilon
     states = model.constraint.normalize_obs(data.observations).astype(np.float32)
     tree = KDTree(states)
@@ -56,7 +57,7 @@ def main() -> None:
     own = tree.query(states[:: max(1, len(states) // 2000)], k=2)[0][:, 1]  # leave-one-out: the second neighbour
 
     def share(mask: np.ndarray) -> float | None:
-        return float(mask.mean()) if mask.size else None
+        return float(mask.mean()) if mask.size and model.trains_dff else None
 
     result = {
         "command": "python scripts/visited_feasibility.py "
@@ -64,13 +65,15 @@ def main() -> None:
         "visited_pairs": len(distance),
         "epsilon": epsilon,
         "ood_rate": float((distance > epsilon).mean()),
-        "auroc_F_id_vs_ood": float(auroc(feasibility[inside], feasibility[outside]))
-        if inside.any() and outside.any()
-        else None,
+        "auroc_F_id_vs_ood": (
+            float(auroc(feasibility[inside], feasibility[outside]))
+            if model.trains_dff and inside.any() and outside.any()
+            else None
+        ),
         "share_F_positive_on_ood": share(feasibility[outside] > 0),
         "share_F_nonpositive_on_id": share(feasibility[inside] <= 0),
-        "median_F_ood": float(np.median(feasibility[outside])) if outside.any() else None,
-        "median_F_id": float(np.median(feasibility[inside])) if inside.any() else None,
+        "median_F_ood": float(np.median(feasibility[outside])) if outside.any() and model.trains_dff else None,
+        "median_F_id": float(np.median(feasibility[inside])) if inside.any() and model.trains_dff else None,
         "median_distance_over_epsilon": float(np.median(distance / epsilon)),
         "median_state_distance_visited": float(np.median(visited_state_distance)),
         "median_state_distance_dataset_leave_one_out": float(np.median(own)),
