@@ -360,3 +360,8 @@ def test_the_prdc_ablation_without_dff_networks_trains_the_same_actor_and_q(pend
         without.feasibility(pendulum_data.observations[:3], pendulum_data.actions[:3])
     with pytest.raises(ValueError, match="lambda_init=0"):
         DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs={"n_feasibility": 0})
+    # The DFF-only options are not read (DCRL_DFG.dff_only_arguments): the next-state shortcut has nothing to do.
+    shortcut = {**ablation, "skip_dominated_next_queries": True, "dff_lower_bound_noise": 1.0}
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs={"n_feasibility": 0}, **shortcut)
+    model.learn(5)
+    assert model.nn_timing["next_queries"] == 0 and model.nn_timing["extra_queries"] == 0

@@ -218,6 +218,25 @@ def test_a_fresh_peer_start_keeps_the_settings_the_grid_wrote(toycar_file, tmp_p
     assert peers.read_checkpoint(cell.folder)["step"] == 10
 
 
+def test_a_run_without_dff_keeps_across_changes_of_the_dff_defaults(toycar_file, tmp_path):
+    """The DFF-free PRDC ablation never reads the DFF's arguments: a change of their defaults keeps its stored run
+    (and the report does not call it stale), where the DCRL-DFG run with DFFs starts again."""
+    config = config_for(toycar_file, ["prdc_ablation", "dcrl_dfg"])
+    cells, _ = grid.plan_cells(config, tmp_path, None)
+    unread = bs.store.unread_defaults("DCRL_DFG", {"policy_kwargs": {"n_feasibility": 0}})
+    assert unread and unread <= set(bs.store.constructor_defaults("DCRL_DFG"))  # real arguments, no typo
+    assert not bs.store.unread_defaults("DCRL_DFG", {}) and not bs.store.unread_defaults("DCRL_DFI", {})
+    for cell, kept in zip(cells, (True, False), strict=True):
+        settings = bs.run_settings(config, cell.info, cell.algo, 0)
+        older = {**settings, "defaults": {**settings["defaults"], "dff_gamma": 0.99, "lambda_max": 5.0}}
+        assert bs.store.settings_compatible(older, settings, "DCRL_DFG") is kept
+        older_alpha = {**settings, "defaults": {**settings["defaults"], "alpha": 1.0}}  # read by both: a change
+        assert not bs.store.settings_compatible(older_alpha, settings, "DCRL_DFG")
+        result = {**older, "seed": 0, "dataset": cell.info.label}
+        stale = bs.stale_defaults([result], config)
+        assert (stale == []) is kept
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("SB3_DCRL_PEER_PYTHON"), reason="needs a d3rlpy Python (SB3_DCRL_PEER_PYTHON)")
 def test_a_real_peer_run_started_by_the_grid_resumes(tmp_path):

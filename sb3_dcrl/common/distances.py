@@ -247,7 +247,7 @@ class BatchDistances:
         n_queries = int(inside.sum()) + int(outside.sum())
         next_bounds = next_query.bound  # the filtering below makes new arrays
         searched = np.ones(len(next_bounds), dtype=bool)
-        if self.skip_dominated_next_queries:
+        if self.skip_dominated_next_queries and self.next_distances:
             if draw.target_values is None:
                 raise ValueError("skip_dominated_next_queries needs the target values at s' in the draw.")
             searched, outside = self._undominated(draw.target_values.dff, inside, outside, next_query)

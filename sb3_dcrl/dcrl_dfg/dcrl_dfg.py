@@ -88,6 +88,23 @@ class DCRL_DFG(DFFActorCritic):
     lambda_ood_target = 0.05
     skip_dominated_lower_bound_queries = True  # the same training either way
     dff_lower_bound_freq = 1
+    #: arguments a DCRL_DFG without DFF networks (``policy_kwargs`` ``n_feasibility=0``, lambda 0) never reads: it
+    #: trains the same whatever their values (a stored run of the scores grid's PRDC ablation outlives their changes)
+    dff_only_arguments: ClassVar[tuple[str, ...]] = (
+        "dff_gamma",
+        "dff_lower_bound_coef",
+        "dff_target_noise",
+        "dff_lower_bound_noise",
+        "dff_lower_bound_uniform",
+        "dff_lower_bound_state_noise",
+        "dff_lower_bound_freq",
+        "dff_term_normalized",
+        "skip_dominated_next_queries",
+        "skip_dominated_lower_bound_queries",
+        "lambda_dual",
+        "lambda_ood_target",
+        "lambda_max",
+    )
     #: lower-bound draws so far, whose count decides which batches carry the lower bound (dff_lower_bound_freq)
     _lower_bound_draws = 0
 

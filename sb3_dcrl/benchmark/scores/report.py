@@ -20,7 +20,7 @@ from sb3_dcrl.benchmark.scores.config import (
     dataset_label,
     is_in_package,
 )
-from sb3_dcrl.benchmark.scores.store import constructor_defaults, is_legacy_default
+from sb3_dcrl.benchmark.scores.store import constructor_defaults, is_legacy_default, unread_defaults
 from sb3_dcrl.benchmark.scores.support import SUPPORT_EPISODES, read_support
 
 
@@ -253,9 +253,10 @@ def stale_defaults(results: Sequence[dict[str, Any]], config: ScoresConfig | Non
         class_name = algorithm_spec(algo, config)["class"]
         now = current.setdefault(class_name, constructor_defaults(class_name))
         then = result.get("defaults", {})
-        changed = [f"{k} = {then[k]!r} (now {v!r})" for k, v in now.items() if k in then and then[k] != v]
+        unread = unread_defaults(class_name, result.get("hyperparameters", {}))  # e.g. the DFF-free ablation's
+        changed = [f"{k} = {then[k]!r} (now {v!r})" for k, v in now.items() if k in then and then[k] != v and k not in unread]
         # A default added since, at the value its class keeps for older models, changes nothing (store.settings_compatible).
-        missing = [k for k in now if k not in then and not is_legacy_default(class_name, k, now[k])]
+        missing = [k for k in now if k not in then and k not in unread and not is_legacy_default(class_name, k, now[k])]
         if missing:
             shown = ", ".join(missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
             changed.append(f"not recorded: {shown}")

@@ -77,6 +77,23 @@ def run_settings(config: ScoresConfig, dataset: Any, algo: str, seed: int) -> di
     }
 
 
+def unread_defaults(class_name: str | None, hyperparameters: dict[str, Any]) -> set[str]:
+    """Class defaults that a run with these keyword arguments never reads, so that their changes leave it as it
+    is: a DCRL_DFG without DFF networks (``policy_kwargs`` ``n_feasibility=0``, the PRDC ablation) ignores
+    :attr:`~sb3_dcrl.DCRL_DFG.dff_only_arguments`."""
+    if class_name != "DCRL_DFG" or (hyperparameters.get("policy_kwargs") or {}).get("n_feasibility") != 0:
+        return set()
+    return set(in_package_classes()["DCRL_DFG"].dff_only_arguments)  # type: ignore[attr-defined]
+
+
+def _read_settings(settings: dict[str, Any], class_name: str | None) -> dict[str, Any]:
+    """``settings`` without the defaults its run never reads (:func:`unread_defaults`)."""
+    unread = unread_defaults(class_name, settings.get("hyperparameters", {}))
+    if not unread or "defaults" not in settings:
+        return settings
+    return {**settings, "defaults": {k: v for k, v in settings["defaults"].items() if k not in unread}}
+
+
 def settings_compatible(stored: dict[str, Any], current: dict[str, Any], class_name: str | None = None) -> bool:
     """Whether a run stored with ``stored`` settings is the run that ``current`` would make.
 
@@ -84,8 +101,13 @@ def settings_compatible(stored: dict[str, Any], current: dict[str, Any], class_n
     started, each at the value its class keeps for models saved before it existed (the class attribute
     of that name): the stored run trained as that value trains. Any other difference is a different run.
 
+    Defaults the run never reads (:func:`unread_defaults`) do not count.
+
     :param class_name: the in-package class of the run (``None``: a peer, whose settings must be equal)
     """
+    if stored == current:
+        return True
+    stored, current = _read_settings(stored, class_name), _read_settings(current, class_name)
     if stored == current:
         return True
     if class_name is None or {k: v for k, v in stored.items() if k != "defaults"} != {
