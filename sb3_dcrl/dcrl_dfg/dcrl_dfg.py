@@ -39,7 +39,9 @@ class DCRL_DFG(DFFActorCritic):
     """Dataset Feasibility Guidance, an offline actor-critic with a Dataset Feasibility Function.
 
     Takes every argument of :class:`~sb3_dcrl.common.actor_critic.DFFActorCritic` (the TD3, constraint
-    and DFF settings, listed there), plus:
+    and DFF settings, listed there), plus the ones below. ``policy_kwargs={"n_feasibility": n}`` sets the
+    number of DFF networks: 2 (twins, the default), 1 (a cheaper step, a weaker DFF: docs/dcrl_dfg.md), or 0
+    (no DFF, with ``lambda_init=0`` and ``lambda_lr=0`` only: the PRDC ablation).
 
     :param policy: the policy model (``"MlpPolicy"``)
     :param env: the environment (spaces and evaluation only; ``learn()`` never steps it)
