@@ -48,37 +48,34 @@ def main() -> None:
     )
     obs, actions = visited.observations, visited.actions
     distance, epsilon = model.constraint.distance(obs, actions), float(model.epsilon_)
-    # A model without DFF (the PRDC ablation) gives the distances only.
-    feasibility = model.feasibility(obs, actions) if model.trains_dff else np.full(len(obs), np.nan)
     inside, outside = distance <= epsilon, distance > 2 * epsilon
     states = model.constraint.normalize_obs(data.observations).astype(np.float32)
     tree = KDTree(states)
     visited_state_distance = tree.query(model.constraint.normalize_obs(obs).astype(np.float32), k=1)[0]
     own = tree.query(states[:: max(1, len(states) // 2000)], k=2)[0][:, 1]  # leave-one-out: the second neighbour
-
-    def share(mask: np.ndarray) -> float | None:
-        return float(mask.mean()) if mask.size and model.trains_dff else None
-
     result = {
         "command": "python scripts/visited_feasibility.py "
         + " ".join(f"--{k} {v}" for k, v in vars(args).items() if v is not None),
         "visited_pairs": len(distance),
         "epsilon": epsilon,
         "ood_rate": float((distance > epsilon).mean()),
-        "auroc_F_id_vs_ood": (
-            float(auroc(feasibility[inside], feasibility[outside]))
-            if model.trains_dff and inside.any() and outside.any()
-            else None
-        ),
-        "share_F_positive_on_ood": share(feasibility[outside] > 0),
-        "share_F_nonpositive_on_id": share(feasibility[inside] <= 0),
-        "median_F_ood": float(np.median(feasibility[outside])) if outside.any() and model.trains_dff else None,
-        "median_F_id": float(np.median(feasibility[inside])) if inside.any() and model.trains_dff else None,
         "median_distance_over_epsilon": float(np.median(distance / epsilon)),
         "median_state_distance_visited": float(np.median(visited_state_distance)),
         "median_state_distance_dataset_leave_one_out": float(np.median(own)),
         "episode_lengths": [int(n) for n in visited.episode_lengths],
     }
+    # A model without DFF (the PRDC ablation) gives the distances only, its F figures None.
+    f_keys = ("auroc_F_id_vs_ood", "share_F_positive_on_ood", "share_F_nonpositive_on_id", "median_F_ood", "median_F_id")
+    result.update(dict.fromkeys(f_keys))
+    if model.trains_dff and inside.any() and outside.any():
+        feasibility = model.feasibility(obs, actions)
+        result.update(
+            auroc_F_id_vs_ood=float(auroc(feasibility[inside], feasibility[outside])),
+            share_F_positive_on_ood=float((feasibility[outside] > 0).mean()),
+            share_F_nonpositive_on_id=float((feasibility[inside] <= 0).mean()),
+            median_F_ood=float(np.median(feasibility[outside])),
+            median_F_id=float(np.median(feasibility[inside])),
+        )
     print(json.dumps(result, indent=1))
     if args.out is not None:
         args.out.write_text(json.dumps(result, indent=1))

@@ -151,6 +151,11 @@ class DFFActorCritic(OfflineAlgorithm):
             _init_setup_model=_init_setup_model,
         )
         self.policy_kwargs.setdefault("n_feasibility", DFF_TWINS * self.dff_levels)
+        if not self.trains_dff and (self.lambda_ != 0.0 or self.lambda_lr != 0.0):
+            raise ValueError(
+                "A model without DFF networks (policy_kwargs n_feasibility=0) has no DFF term: it needs "
+                f"lambda_init=0 and lambda_lr=0 (DCRL_DFG's PRDC ablation), got {self.lambda_} and {self.lambda_lr}."
+            )
         if _init_setup_model:
             self._setup_model()
 

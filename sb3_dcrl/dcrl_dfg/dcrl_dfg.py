@@ -147,13 +147,6 @@ class DCRL_DFG(DFFActorCritic):
                 f"dff_lower_bound_freq must be >= 1, and 1 unless the lower bound is sampled (dff_lower_bound_noise, "
                 f"dff_lower_bound_uniform or dff_lower_bound_state_noise > 0), got {dff_lower_bound_freq}."
             )
-        n_feasibility = (kwargs.get("policy_kwargs") or {}).get("n_feasibility")
-        if n_feasibility == 0 and (kwargs.get("lambda_init", 1.0) != 0.0 or kwargs.get("lambda_lr", 0.0) != 0.0):
-            raise ValueError(
-                "A DCRL_DFG without DFF networks (policy_kwargs n_feasibility=0) has no DFF term: it needs "
-                f"lambda_init=0 and lambda_lr=0 (the PRDC ablation), got {kwargs.get('lambda_init', 1.0)} and "
-                f"{kwargs.get('lambda_lr', 0.0)}."
-            )
         self.nn_action_weight = nn_action_weight
         self.skip_dominated_next_queries = skip_dominated_next_queries
         self.dff_lower_bound_noise = dff_lower_bound_noise

@@ -105,8 +105,6 @@ def settings_compatible(stored: dict[str, Any], current: dict[str, Any], class_n
 
     :param class_name: the in-package class of the run (``None``: a peer, whose settings must be equal)
     """
-    if stored == current:
-        return True
     stored, current = _read_settings(stored, class_name), _read_settings(current, class_name)
     if stored == current:
         return True
