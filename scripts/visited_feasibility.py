@@ -63,6 +63,10 @@ def main() -> None:
         "median_state_distance_visited": float(np.median(visited_state_distance)),
         "median_state_distance_dataset_leave_one_out": float(np.median(own)),
         "episode_lengths": [int(n) for n in visited.episode_lengths],
+        # the spread over episodes says how much one measurement of a few episodes can be trusted
+        "ood_rate_per_episode": [
+            float((part > epsilon).mean()) for part in np.split(distance, np.cumsum(visited.episode_lengths)[:-1])
+        ],
     }
     # A model without DFF (the PRDC ablation) gives the distances only, its F figures None.
     f_keys = ("auroc_F_id_vs_ood", "share_F_positive_on_ood", "share_F_nonpositive_on_id", "median_F_ood", "median_F_id")

@@ -13,7 +13,7 @@ import pytest
 
 from sb3_dcrl.benchmark import peers
 from sb3_dcrl.benchmark import scores as bs
-from sb3_dcrl.benchmark.scores import grid
+from sb3_dcrl.benchmark.scores import grid, support
 from sb3_dcrl.datasets.loaders import save_npz
 from sb3_dcrl.envs import toy_car
 
@@ -88,6 +88,14 @@ def test_grid_runs_resumes_and_reports_from_stored_results(toycar_file, tmp_path
     # `scores --support` measures the finished runs that lack it, and only those.
     (bs.run_dir(tmp_path, config, "toycar-tiny", "dcrl_dfg", 1) / "support.json").unlink()
     assert grid.measure_missing_support(config, tmp_path) == 1 and grid.measure_missing_support(config, tmp_path) == 0
+    # A measurement over another number of episodes counts as missing, and is made again over today's.
+    support_file = bs.run_dir(tmp_path, config, "toycar-tiny", "bc", 0) / "support.json"
+    stored = json.loads(support_file.read_text())
+    assert stored["episodes"] == support.SUPPORT_EPISODES
+    support_file.write_text(json.dumps({**stored, "episodes": support.SUPPORT_EPISODES - 1}))
+    assert support.read_support(support_file.parent) is None
+    assert grid.measure_missing_support(config, tmp_path) == 1
+    assert json.loads(support_file.read_text())["episodes"] == support.SUPPORT_EPISODES
     assert (tmp_path / "curves.png").stat().st_size > 1000
     rows = (tmp_path / "scores.csv").read_text().splitlines()
     assert len(rows) == 5 and rows[0].startswith("dataset,algo,label,score_mean")

@@ -27,8 +27,9 @@ from sb3_dcrl.benchmark import peers
 SUPPORT_FILE = "support.json"
 #: dataset states drawn (seeded) for ``ood_rate``
 SUPPORT_STATES = 10_000
-#: evaluation episodes of ``ood_rate_visited``
-SUPPORT_EPISODES = 5
+#: evaluation episodes of ``ood_rate_visited``: one policy's per-episode rates spread by up to 0.2 (sd), so that
+#: the mean of 5 episodes moved by up to 0.1 between reset seeds (docs/benchmarks.md, the drift screen)
+SUPPORT_EPISODES = 20
 
 
 def measure_support(
@@ -95,6 +96,10 @@ def write_support(folder: str | Path, class_name: str, env_id: str, data: Any) -
 
 
 def read_support(folder: str | Path) -> dict[str, Any] | None:
-    """A run folder's stored measurement, or ``None``."""
+    """A run folder's stored measurement, or ``None`` when it has none, or one over another number of episodes
+    than :data:`SUPPORT_EPISODES` (``scores --support`` measures it again)."""
     path = Path(folder) / SUPPORT_FILE
-    return json.loads(path.read_text()) if path.exists() else None
+    if not path.exists():
+        return None
+    support: dict[str, Any] = json.loads(path.read_text())
+    return support if support.get("episodes") == SUPPORT_EPISODES else None
