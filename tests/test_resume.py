@@ -224,14 +224,22 @@ def test_a_run_without_dff_keeps_across_changes_of_the_dff_defaults(toycar_file,
     config = config_for(toycar_file, ["prdc_ablation", "dcrl_dfg"])
     cells, _ = grid.plan_cells(config, tmp_path, None)
     unread = bs.store.unread_defaults("DCRL_DFG", {"policy_kwargs": {"n_feasibility": 0}})
-    assert unread and unread <= set(bs.store.constructor_defaults("DCRL_DFG"))  # real arguments, no typo
+    dff_only = set(DCRL_DFG.dff_only_arguments)
+    assert dff_only and dff_only <= unread and dff_only <= set(bs.store.constructor_defaults("DCRL_DFG"))  # no typo
     assert not bs.store.unread_defaults("DCRL_DFG", {}) and not bs.store.unread_defaults("DCRL_DFI", {})
+    # A default that the run's own keyword arguments override is never read either, with DFFs or without.
+    assert bs.store.unread_defaults("DCRL_DFG", {"nn_action_weight": 1.0}) == {"nn_action_weight"}
+    ablation = bs.store.unread_defaults("DCRL_DFG", {"lambda_init": 0.0, "policy_kwargs": {"n_feasibility": 0}})
+    assert {"lambda_init", "dff_gamma"} <= ablation
     for cell, kept in zip(cells, (True, False), strict=True):
         settings = bs.run_settings(config, cell.info, cell.algo, 0)
         older = {**settings, "defaults": {**settings["defaults"], "dff_gamma": 0.99, "lambda_max": 5.0}}
         assert bs.store.settings_compatible(older, settings, "DCRL_DFG") is kept
         older_alpha = {**settings, "defaults": {**settings["defaults"], "alpha": 1.0}}  # read by both: a change
         assert not bs.store.settings_compatible(older_alpha, settings, "DCRL_DFG")
+        # The ablation sets nn_action_weight itself: a change of its default keeps it; DCRL-DFG reads the default.
+        older_nn = {**settings, "defaults": {**settings["defaults"], "nn_action_weight": 0.5}}
+        assert bs.store.settings_compatible(older_nn, settings, "DCRL_DFG") is kept
         result = {**older, "seed": 0, "dataset": cell.info.label}
         stale = bs.stale_defaults([result], config)
         assert (stale == []) is kept

@@ -8,8 +8,9 @@ minimises
            + nn_action_weight * mean(||pi(s) - a_nn||^2),
 
 with ``lambda`` fixed or adapted by dual ascent, ``lambda <- max(0, lambda + eta * mean(max_j F_j))``.
-``lambda = 0`` with ``nn_action_weight = 1`` is PRDC (Ran et al., 2023, "Policy Regularization
-with Dataset Constraint for Offline Reinforcement Learning", eq. 6), the ablation.
+The last term is PRDC's (Ran et al., 2023, "Policy Regularization with Dataset Constraint for Offline
+Reinforcement Learning", eq. 6), on by default (``nn_action_weight = 1``): ``lambda = 0`` leaves PRDC alone,
+the ablation, which differs from the default by the DFF term only (why: docs/dcrl_dfg.md).
 """
 
 from __future__ import annotations
@@ -47,7 +48,8 @@ class DCRL_DFG(DFFActorCritic):
     :param env: the environment (spaces and evaluation only; ``learn()`` never steps it)
     :param dataset: an :class:`~sb3_dcrl.datasets.OfflineDataset`, a path or a registered name
     :param nn_action_weight: weight of PRDC's ``||pi(s) - a_nn||^2`` term, ``a_nn`` the action of the
-        dataset key nearest to ``(s, pi(s))`` (0: off)
+        dataset key nearest to ``(s, pi(s))``; it pulls ``pi(s)`` toward the data inside epsilon too, where the
+        DFF term does not (0: the DFF alone, the method as first written; measured: docs/dcrl_dfg.md)
     :param skip_dominated_next_queries: leave out the exact search of a next-state query whose cost cannot
         change the DFF target (the targets are the same; with ``prefetch`` the decision uses the target
         networks one update earlier). Off by default (measured: docs/benchmarks.md)
@@ -115,7 +117,7 @@ class DCRL_DFG(DFFActorCritic):
         policy: str | type[DCRLPolicy],
         env: GymEnv | str | None,
         dataset: DatasetSpec | None = None,
-        nn_action_weight: float = 0.0,
+        nn_action_weight: float = 1.0,
         skip_dominated_next_queries: bool = False,
         dff_lower_bound_noise: float = 1.0,
         dff_lower_bound_uniform: float = 0.0,

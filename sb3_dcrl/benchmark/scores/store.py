@@ -79,11 +79,14 @@ def run_settings(config: ScoresConfig, dataset: Any, algo: str, seed: int) -> di
 
 def unread_defaults(class_name: str | None, hyperparameters: dict[str, Any]) -> set[str]:
     """Class defaults that a run with these keyword arguments never reads, so that their changes leave it as it
-    is: a DCRL_DFG without DFF networks (``policy_kwargs`` ``n_feasibility=0``, the PRDC ablation) ignores
-    :attr:`~sb3_dcrl.DCRL_DFG.dff_only_arguments`."""
-    if class_name != "DCRL_DFG" or (hyperparameters.get("policy_kwargs") or {}).get("n_feasibility") != 0:
+    is: those its keyword arguments set (the PRDC ablation's ``nn_action_weight``), and, for a DCRL_DFG without
+    DFF networks (``policy_kwargs`` ``n_feasibility=0``), :attr:`~sb3_dcrl.DCRL_DFG.dff_only_arguments`."""
+    if class_name is None:
         return set()
-    return set(in_package_classes()["DCRL_DFG"].dff_only_arguments)  # type: ignore[attr-defined]
+    unread = set(hyperparameters)
+    if class_name == "DCRL_DFG" and (hyperparameters.get("policy_kwargs") or {}).get("n_feasibility") == 0:
+        unread |= set(in_package_classes()["DCRL_DFG"].dff_only_arguments)  # type: ignore[attr-defined]
+    return unread
 
 
 def _read_settings(settings: dict[str, Any], class_name: str | None) -> dict[str, Any]:
