@@ -5,7 +5,10 @@
 #   DATA=~/data OUT=~/scores-100k PEER_PYTHON=~/venv-peers/bin/python nohup bash scripts/run_scores_grid.sh --algorithms bc td3_plus_bc iql prdc &
 #   DATA=~/data OUT=~/scores-100k nohup bash scripts/run_scores_grid.sh --algorithms dcrl_dfg prdc_ablation dcrl_dfi &
 # then the report: python -m sb3_dcrl.benchmark scores --config cpu-100k --out "$OUT" --report-only --docs docs
+# Finished runs are also kept in ARCHIVE (default docs/_static/scores-cpu-100k-runs, committed: a few kB a run),
+# and put back from there into OUT, so a grid on a new machine redoes none of them (scores.archive).
 set -u
 export OMP_NUM_THREADS=1 SB3_DCRL_DATA="${DATA:-$HOME/.sb3_dcrl/datasets}"
 [ -n "${PEER_PYTHON:-}" ] && export SB3_DCRL_PEER_PYTHON="$PEER_PYTHON"
-exec python -m sb3_dcrl.benchmark scores --config cpu-100k --out "${OUT:?set OUT to the results folder}" --no-progress --no-report "$@"
+exec python -m sb3_dcrl.benchmark scores --config cpu-100k --out "${OUT:?set OUT to the results folder}" --no-progress --no-report \
+    --archive "${ARCHIVE:-$(dirname "$0")/../docs/_static/scores-cpu-100k-runs}" "$@"

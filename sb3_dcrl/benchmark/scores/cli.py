@@ -9,7 +9,7 @@ from pathlib import Path
 
 from sb3_dcrl.benchmark import scores as package
 from sb3_dcrl.benchmark.scores.config import PEER_PYTHON_ENV, load_config
-from sb3_dcrl.benchmark.scores.grid import measure_missing_support, run_scores
+from sb3_dcrl.benchmark.scores.grid import measure_missing_support, run_scores, sync_with_archive
 from sb3_dcrl.benchmark.scores.report import collect_results, write_report
 
 
@@ -38,6 +38,13 @@ def cli(argv: Sequence[str] | None = None) -> None:
         action="store_true",
         help="first measure the end-of-training OOD rate of finished in-package runs that lack it (scores.support)",
     )
+    parser.add_argument(
+        "--archive",
+        type=Path,
+        default=None,
+        help="keep every finished run's small files (no checkpoints) in this folder too, and put back those missing "
+        "from --out: commit it, and a grid on a new machine redoes none of them (scores.archive)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     try:
@@ -52,9 +59,13 @@ def cli(argv: Sequence[str] | None = None) -> None:
         parser.error(str(error))
     out = args.out or Path("runs") / f"scores-{config.name}"
     failures: list[str] = []
+    if args.archive is not None:
+        # Before --support: a put-back run has no checkpoint, and a fresh measurement is archived below.
+        sync_with_archive(out, args.archive)
     if args.support:
         print(f"[scores] measured the OOD rate of {measure_missing_support(config, out)} finished run(s)")
     if args.report_only:
+        sync_with_archive(out, args.archive)
         results = collect_results(out, config)
     else:
         results = run_scores(
@@ -65,6 +76,7 @@ def cli(argv: Sequence[str] | None = None) -> None:
             failures=failures,
             launcher=args.launcher,
             address=args.address,
+            archive=args.archive,
         )
     if not args.no_report:
         report = write_report(config, results, out, args.docs)

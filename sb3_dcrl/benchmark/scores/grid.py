@@ -319,6 +319,17 @@ def measure_missing_support(config: ScoresConfig, out: str | Path) -> int:
     return measured
 
 
+def sync_with_archive(out: Path, archive: str | Path | None) -> None:
+    """Synchronise ``out`` with ``archive`` (nothing without one), saying what moved."""
+    if archive is None:
+        return
+    from sb3_dcrl.benchmark.scores.archive import sync_archive
+
+    archived, restored = sync_archive(out, archive)
+    if archived or restored:
+        print(f"[scores] archive {archive}: {archived} run(s) archived, {restored} put back into {out}")
+
+
 def run_scores(
     config: ScoresConfig,
     out: str | Path,
@@ -327,6 +338,7 @@ def run_scores(
     failures: list[str] | None = None,
     launcher: str = "local",
     address: str | None = None,
+    archive: str | Path | None = None,
 ) -> list[dict[str, Any]]:
     """Run every (dataset, algorithm, seed) of ``config`` not finished yet in ``out``, then return all results.
 
@@ -342,12 +354,16 @@ def run_scores(
     :param failures: a list that receives one line per failed run (the command line exits non-zero then)
     :param launcher: ``"local"`` or ``"ray"``
     :param address: the Ray cluster's address (``None``: a local Ray with this machine's cores)
+    :param archive: a folder that keeps every finished run's small files (:mod:`~sb3_dcrl.benchmark.scores.archive`):
+        synchronised before planning, so that archived runs are not redone, and after each finished run
     :return: the finished runs, as :func:`~sb3_dcrl.benchmark.scores.report.collect_results` reads them
     """
     from tqdm.auto import tqdm
 
     peer_python = peer_python or os.environ.get(PEER_PYTHON_ENV) or None
     out = Path(out)
+    sync = functools.partial(sync_with_archive, out, archive)
+    sync()
     todo, finished = plan_cells(config, out, peer_python)
     print(f"[scores] {config.name}: {len(todo)} runs to do, {finished} already finished (reused) in {out}")
     failures = [] if failures is None else failures
@@ -355,6 +371,7 @@ def run_scores(
         from sb3_dcrl.benchmark.scores.ray_launcher import run_cells
 
         failures.extend(run_cells(config, todo, out, peer_python, address))
+        sync()
     elif launcher != "local":
         raise ValueError(f"launcher must be 'local' or 'ray', got {launcher!r}.")
     else:
@@ -364,6 +381,7 @@ def run_scores(
                 try:
                     if run_cell(config, cell, peer_python, bar) != "done":
                         bar.update(config.steps)
+                    sync()
                 except Exception as error:  # one failed run must not stop the grid
                     failures.append(f"{cell.info.label} {cell.algo} seed {cell.seed}: {error}")
                     print(f"[scores] FAILED {failures[-1]}")
