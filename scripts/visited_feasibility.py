@@ -8,7 +8,7 @@ visited pairs, the share of OOD pairs with ``F > 0``, and how far the visited *s
 drift from an action choice.
 
     python scripts/visited_feasibility.py --model <run>/checkpoints/step000100000.zip \\
-        --dataset hopper-medium-v5.hdf5 --env Hopper-v5 --episodes 5 --out visited.json
+        --dataset hopper-medium-v5.hdf5 --env Hopper-v5 --out visited.json
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from pykdtree.kdtree import KDTree
 
 from sb3_dcrl import DCRL_DFG
 from sb3_dcrl.benchmark.dff_diagnostics import auroc
+from sb3_dcrl.benchmark.scores.support import SUPPORT_EPISODES
 from sb3_dcrl.datasets import load_dataset
 from sb3_dcrl.datasets.collect import rollout
 
@@ -33,7 +34,12 @@ def main() -> None:
     parser.add_argument("--model", required=True, help="a saved DCRL_DFG zip")
     parser.add_argument("--dataset", required=True, help="the dataset it was trained on")
     parser.add_argument("--env", required=True)
-    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument(
+        "--episodes",
+        type=int,
+        default=SUPPORT_EPISODES,
+        help=f"evaluation episodes (default {SUPPORT_EPISODES}, as the scores grid: fewer are too noisy)",
+    )
     parser.add_argument("--seed", type=int, default=123, help="seed of the episodes' resets")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
