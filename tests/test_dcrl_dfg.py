@@ -238,6 +238,42 @@ def test_the_critic_ensemble_names_its_members(pendulum_data, pendulum_env) -> N
         model.feasibility(pendulum_data.observations[:2], pendulum_data.actions[:2], level=2)
 
 
+def test_dffs_of_their_own_size_are_a_second_ensemble_with_the_same_members(tmp_path, pendulum_data, pendulum_env) -> None:
+    """dff_net_arch: the DFFs in their own ensemble; every member selection, per-member inputs and save/load
+    behave as the fused ensemble's do."""
+    kwargs = {"policy_kwargs": {"net_arch": [32, 32], "dff_net_arch": [16]}, "batch_size": 64}
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **kwargs)
+    critic = model.critic
+    assert DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **SMALL).critic.dff_ensemble is None  # fused
+    assert critic.dff_ensemble is not None and critic.ensemble.n_members == 2 and critic.dff_ensemble.n_members == 2
+    assert [tuple(layer.weight.shape) for layer in critic.dff_ensemble.layers] == [(2, 4, 16), (2, 16, 1)]
+    obs = th.as_tensor(pendulum_data.observations[:16])
+    actions = th.as_tensor(model.policy.scale_action(pendulum_data.actions[:16]))
+    other = th.flip(actions, dims=[0])
+    with th.no_grad():
+        x = th.cat([critic.extract_features(obs, critic.features_extractor), actions], dim=1)
+        every = critic.all_values(obs, actions)
+        th.testing.assert_close(every, th.cat([critic.ensemble(x), critic.dff_ensemble(x)], dim=1))
+        for start in range(4):
+            for stop in range(start + 1, 5):
+                th.testing.assert_close(critic.all_values(obs, actions, slice(start, stop)), every[:, start:stop])
+        # Per-member actions across the two ensembles: member j sees its own actions.
+        mixed = critic.all_values(obs, th.stack([actions, other, other, actions]))
+        at_other = critic.all_values(obs, other)
+        th.testing.assert_close(mixed, th.stack([every[:, 0], at_other[:, 1], at_other[:, 2], every[:, 3]], dim=1))
+        values = critic.values(obs, actions, other)
+        th.testing.assert_close(values.q, every[:, :2])
+        th.testing.assert_close(values.dff, at_other[:, 2:])
+    model.learn(60)
+    model.save(tmp_path / "small_dff")
+    loaded = DCRL_DFG.load(tmp_path / "small_dff", env=pendulum_env)
+    assert loaded.policy.dff_net_arch == [16] and loaded.critic_target.dff_ensemble is not None
+    np.testing.assert_array_equal(
+        loaded.feasibility(pendulum_data.observations[:8], pendulum_data.actions[:8]),
+        model.feasibility(pendulum_data.observations[:8], pendulum_data.actions[:8]),
+    )
+
+
 def test_actor_step_leaves_the_critic_gradients_alone(pendulum_data, pendulum_env) -> None:
     model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, nn_action_weight=1.0, **SMALL)
     model.learn(4)

@@ -107,9 +107,14 @@ class DCRLCritic(BaseModel):
     :param n_critics: number of Q-networks
     :param n_feasibility: number of DFF networks
     :param share_features_extractor: whether the features extractor is shared with the actor
+    :param dff_net_arch: hidden layer sizes of the DFF networks, when they differ from ``net_arch``: the DFFs
+        are then a second ensemble beside the Q-networks' (two batched passes where one served all members),
+        e.g. smaller DFFs for a cheaper step (``None``: ``net_arch``, one fused ensemble)
     """
 
     features_extractor: BaseFeaturesExtractor
+    #: the DFF networks when their sizes differ from the Q-networks' (``dff_net_arch``), else ``None``: in ``ensemble``
+    dff_ensemble: EnsembleMLP | None
 
     def __init__(
         self,
@@ -123,6 +128,7 @@ class DCRLCritic(BaseModel):
         n_critics: int = 2,
         n_feasibility: int = 2,
         share_features_extractor: bool = False,
+        dff_net_arch: list[int] | None = None,
     ) -> None:
         super().__init__(
             observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
@@ -131,7 +137,13 @@ class DCRLCritic(BaseModel):
         self.share_features_extractor = share_features_extractor
         self.n_critics = n_critics
         self.n_feasibility = n_feasibility
-        self.ensemble = EnsembleMLP(n_critics + n_feasibility, features_dim + action_dim, net_arch, activation_fn)
+        in_features = features_dim + action_dim
+        if dff_net_arch is None or list(dff_net_arch) == list(net_arch) or n_feasibility == 0:
+            self.ensemble = EnsembleMLP(n_critics + n_feasibility, in_features, net_arch, activation_fn)
+            self.dff_ensemble = None
+        else:
+            self.ensemble = EnsembleMLP(n_critics, in_features, net_arch, activation_fn)
+            self.dff_ensemble = EnsembleMLP(n_feasibility, in_features, list(dff_net_arch), activation_fn)
 
     def all_values(self, obs: th.Tensor, actions: th.Tensor, members: slice = slice(None)) -> th.Tensor:
         """Members at ``(obs, actions)``: ``(B, n_critics + n_feasibility)``, or the columns ``members``.
@@ -143,8 +155,27 @@ class DCRLCritic(BaseModel):
             features = self.extract_features(obs, self.features_extractor)
         if actions.dim() == 3:
             features = features.unsqueeze(0).expand(actions.shape[0], *features.shape)
-            return self.ensemble(th.cat([features, actions], dim=2), members)
-        return self.ensemble(th.cat([features, actions], dim=1), members)
+            return self._members(th.cat([features, actions], dim=2), members)
+        return self._members(th.cat([features, actions], dim=1), members)
+
+    def _members(self, x: th.Tensor, members: slice) -> th.Tensor:
+        """The selected members' values at ``x`` (as :meth:`EnsembleMLP.forward`), over both ensembles when the
+        DFFs have their own (``dff_net_arch``)."""
+        if self.dff_ensemble is None:
+            return self.ensemble(x, members)
+        start, stop, step = members.indices(self.n_critics + self.n_feasibility)
+        if step != 1:
+            raise ValueError(f"members must be a contiguous slice, got {members}.")
+        q_members = slice(start, max(start, min(stop, self.n_critics)))
+        dff_members = slice(max(start, self.n_critics) - self.n_critics, max(stop - self.n_critics, 0))
+        n_q = q_members.stop - q_members.start
+        n_dff = max(dff_members.stop - dff_members.start, 0)
+        parts = []
+        if n_q:
+            parts.append(self.ensemble(x[:n_q] if x.dim() == 3 else x, q_members))
+        if n_dff:
+            parts.append(self.dff_ensemble(x[n_q:] if x.dim() == 3 else x, dff_members))
+        return parts[0] if len(parts) == 1 else th.cat(parts, dim=1)
 
     def values(self, obs: th.Tensor, actions: th.Tensor, dff_actions: th.Tensor | None = None) -> EnsembleValues:
         """Every member in one batched pass: the Q-networks at ``(obs, actions)``, the DFFs at
@@ -208,6 +239,7 @@ class DCRLPolicy(TD3Policy):
     Takes every argument of ``TD3Policy``, plus:
 
     :param n_feasibility: number of DFF networks in the critic ensemble (2 for DCRL_DFG, 4 for DCRL_DFI)
+    :param dff_net_arch: hidden layer sizes of the DFF networks (default: the critic's; see :class:`DCRLCritic`)
     """
 
     critic: DCRLCritic  # type: ignore[assignment]
@@ -228,8 +260,10 @@ class DCRLPolicy(TD3Policy):
         n_critics: int = 2,
         share_features_extractor: bool = False,
         n_feasibility: int = 2,
+        dff_net_arch: list[int] | None = None,
     ) -> None:
         self.n_feasibility = n_feasibility
+        self.dff_net_arch = None if dff_net_arch is None else [int(size) for size in dff_net_arch]
         # What the user passed is what is saved; the fused Adam default is decided here, per torch build.
         self._user_optimizer_kwargs = optimizer_kwargs
         if optimizer_kwargs is None and optimizer_class in (th.optim.Adam, th.optim.AdamW) and _fused_adam_on_cpu():
@@ -253,11 +287,13 @@ class DCRLPolicy(TD3Policy):
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> DCRLCritic:  # type: ignore[override]
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
-        return DCRLCritic(**critic_kwargs, n_feasibility=self.n_feasibility).to(self.device)
+        return DCRLCritic(**critic_kwargs, n_feasibility=self.n_feasibility, dff_net_arch=self.dff_net_arch).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data["n_feasibility"] = self.n_feasibility
+        if self.dff_net_arch is not None:  # absent from models saved before it existed, which load as fused
+            data["dff_net_arch"] = self.dff_net_arch
         # Not the fused default: a model saved here must load on a torch build without fused CPU Adam.
         data["optimizer_kwargs"] = self._user_optimizer_kwargs
         return data
