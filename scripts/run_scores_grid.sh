@@ -8,6 +8,10 @@
 # Finished runs are also kept in ARCHIVE (default docs/_static/scores-cpu-100k-runs, committed: a few kB a run),
 # and put back from there into OUT, so a grid on a new machine redoes none of them (scores.archive).
 set -u
+python -c "import sb3_dcrl" 2> /dev/null || {
+    echo "run_scores_grid.sh: '$(command -v python)' cannot import sb3_dcrl: activate the project's environment first (README, Set up)" >&2
+    exit 1
+}
 export OMP_NUM_THREADS=1 SB3_DCRL_DATA="${DATA:-$HOME/.sb3_dcrl/datasets}"
 [ -n "${PEER_PYTHON:-}" ] && export SB3_DCRL_PEER_PYTHON="$PEER_PYTHON"
 exec python -m sb3_dcrl.benchmark scores --config cpu-100k --out "${OUT:?set OUT to the results folder}" --no-progress --no-report \
