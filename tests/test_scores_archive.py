@@ -86,3 +86,14 @@ def test_a_partial_run_under_other_settings_is_left_to_resume(toycar_file, tmp_p
     peers.write_checkpoint(fresh, 10, lambda prefix: Path(f"{prefix}.bc.pt").write_bytes(b"x"), [], 1.0)
     assert sync_archive(tmp_path / "fresh", archive) == (0, 1)  # only seed 1 is put back
     assert peers.read_result(fresh) is None and peers.read_checkpoint(fresh)["step"] == 10
+
+
+def test_the_policy_defaults_that_stored_runs_do_not_record_are_unchanged():
+    """The grid's settings record the algorithms' constructor defaults, not the policy's (store.constructor_defaults):
+    a changed policy default would leave every stored run looking current. Changing one needs that handled first."""
+    import inspect
+
+    from sb3_dcrl.common.policies import DCRLPolicy
+
+    defaults = {name: p.default for name, p in inspect.signature(DCRLPolicy).parameters.items()}
+    assert (defaults["net_arch"], defaults["n_feasibility"], defaults["dff_net_arch"]) == (None, 2, None)
