@@ -62,6 +62,11 @@ def test_a_changed_file_is_archived_again_and_a_partial_run_of_the_same_settings
     assert sync_archive(out, archive) == (1, 0)
     assert (archive / relative / SUPPORT_FILE).read_text() == (folder / SUPPORT_FILE).read_text()
     assert sync_archive(out, archive) == (0, 0)  # nothing changed since
+    # A run redone without a measurement: the archive drops the earlier run's.
+    (folder / SUPPORT_FILE).unlink()
+    assert sync_archive(out, archive) == (1, 0) and not (archive / relative / SUPPORT_FILE).exists()
+    (folder / SUPPORT_FILE).write_text('{"episodes": 20, "remeasured": true}')
+    assert sync_archive(out, archive) == (1, 0)
 
     # A new results folder holding a checkpoint of the same run: the finished run replaces it, which is kept aside.
     fresh = tmp_path / "fresh" / relative

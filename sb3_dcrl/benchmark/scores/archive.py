@@ -40,18 +40,23 @@ def _finished_runs(root: Path) -> list[Path]:
 
 
 def _copy_changed(source: Path, target: Path) -> bool:
-    """Copy the archived files of one run folder where they differ; returns whether any was copied."""
-    copied = False
+    """Make the archived files of ``target`` those of ``source``: copy the ones that differ, remove the ones
+    ``source`` lacks (a measurement of an earlier run); returns whether anything changed."""
+    changed = False
     target.mkdir(parents=True, exist_ok=True)
     # result.json last: a reader that sees it sees the rest of the run whole.
     for name in sorted(ARCHIVED_FILES, key=lambda n: n == peers.RESULT_FILE):
         here, there = source / name, target / name
-        if here.is_file() and (not there.is_file() or there.read_bytes() != here.read_bytes()):
+        if not here.is_file():
+            if there.is_file() and name != peers.RESULT_FILE:
+                there.unlink()
+                changed = True
+        elif not there.is_file() or there.read_bytes() != here.read_bytes():
             tmp = there.with_name(f".{name}.tmp")
             shutil.copyfile(here, tmp)
             tmp.replace(there)
-            copied = True
-    return copied
+            changed = True
+    return changed
 
 
 def _holds_other_run(folder: Path, archived: Path) -> bool:
