@@ -192,13 +192,15 @@ def test_a_changed_setting_starts_the_run_again(toycar_file, tmp_path):
     settings = bs.run_settings(config, cell.info, "bc", 0)
     bs.store.start_or_resume(cell.folder, settings)
     peers.write_checkpoint(cell.folder, 10, lambda prefix: Path(f"{prefix}.bc.pt").write_bytes(b"x"), [], 1.0)
+    (cell.folder / "support.json").write_text("{}")  # the old run's measurement goes with it
     bs.store.start_or_resume(cell.folder, settings)
     assert peers.read_checkpoint(cell.folder) is not None
     bs.store.start_or_resume(cell.folder, {**settings, "steps": 99})
-    assert peers.read_checkpoint(cell.folder) is None
+    assert peers.read_checkpoint(cell.folder) is None and not (cell.folder / "support.json").exists()
     # Nothing measured is deleted: the previous run's files are kept aside.
     (archive,) = (cell.folder / peers.SUPERSEDED_DIR).iterdir()
     assert (archive / peers.CHECKPOINT_FILE).exists() and (archive / bs.store.SETTINGS_FILE).exists()
+    assert (archive / "support.json").exists()
     assert json.loads((archive / bs.store.SETTINGS_FILE).read_text()) == settings
 
 

@@ -32,6 +32,9 @@ import numpy as np
 EVALUATIONS_FILE = "evaluations.jsonl"
 #: File written when a run has finished; its presence is what makes a run "done" on resume.
 RESULT_FILE = "result.json"
+#: The scores grid's measurement of a finished in-package run's policy (:mod:`sb3_dcrl.benchmark.scores.support`):
+#: it belongs to the run, and moves aside with it.
+SUPPORT_FILE = "support.json"
 
 #: The settings d3rlpy's TD3+BC and PRDC scripts share (PRDC is TD3+BC's loop with a dataset constraint).
 TD3_STYLE_KWARGS: dict[str, Any] = {
@@ -189,7 +192,8 @@ def reset_run(run_dir: str | Path, keep_settings: bool = False) -> Path | None:
     :return: the folder they moved to, or ``None`` when there was nothing to move
     """
     run_dir = Path(run_dir)
-    names = (EVALUATIONS_FILE, RESULT_FILE, CHECKPOINT_FILE, CHECKPOINT_DIR) + (() if keep_settings else ("settings.json",))
+    names: tuple[str, ...] = (EVALUATIONS_FILE, RESULT_FILE, CHECKPOINT_FILE, CHECKPOINT_DIR, SUPPORT_FILE)
+    names += () if keep_settings else ("settings.json",)
     present = [run_dir / name for name in names if (run_dir / name).exists()]
     if not any(path.is_dir() or path.stat().st_size > 0 for path in present):
         for path in present:

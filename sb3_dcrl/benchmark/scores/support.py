@@ -24,7 +24,7 @@ import numpy as np
 from sb3_dcrl.benchmark import peers
 
 #: the file of a run folder holding its measurement
-SUPPORT_FILE = "support.json"
+SUPPORT_FILE = peers.SUPPORT_FILE
 #: dataset states drawn (seeded) for ``ood_rate``
 SUPPORT_STATES = 10_000
 #: evaluation episodes of ``ood_rate_visited``: one policy's per-episode rates spread by up to 0.2 (sd), so that
