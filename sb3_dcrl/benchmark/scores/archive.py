@@ -19,7 +19,6 @@ The two copies are synchronised file by file:
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 from sb3_dcrl.benchmark import peers
@@ -48,13 +47,13 @@ def _copy_changed(source: Path, target: Path) -> bool:
     for name in sorted(ARCHIVED_FILES, key=lambda n: n == peers.RESULT_FILE):
         here, there = source / name, target / name
         if not here.is_file():
-            if there.is_file() and name != peers.RESULT_FILE:
+            if there.is_file():
                 there.unlink()
                 changed = True
-        elif not there.is_file() or there.read_bytes() != here.read_bytes():
-            tmp = there.with_name(f".{name}.tmp")
-            shutil.copyfile(here, tmp)
-            tmp.replace(there)
+            continue
+        text = here.read_text()
+        if not there.is_file() or there.read_text() != text:
+            peers._write_atomically(there, text)
             changed = True
     return changed
 

@@ -59,13 +59,12 @@ def cli(argv: Sequence[str] | None = None) -> None:
         parser.error(str(error))
     out = args.out or Path("runs") / f"scores-{config.name}"
     failures: list[str] = []
-    if args.archive is not None:
-        # Before --support: a put-back run has no checkpoint, and a fresh measurement is archived below.
-        sync_with_archive(out, args.archive)
     if args.support:
+        # The archive first: a put-back run comes with its measurement (it has no checkpoint to measure).
+        sync_with_archive(out, args.archive)
         print(f"[scores] measured the OOD rate of {measure_missing_support(config, out)} finished run(s)")
     if args.report_only:
-        sync_with_archive(out, args.archive)
+        sync_with_archive(out, args.archive)  # (run_scores synchronises by itself)
         results = collect_results(out, config)
     else:
         results = run_scores(
