@@ -166,14 +166,13 @@ class DCRLCritic(BaseModel):
         start, stop, step = members.indices(self.n_critics + self.n_feasibility)
         if step != 1:
             raise ValueError(f"members must be a contiguous slice, got {members}.")
-        q_members = slice(start, max(start, min(stop, self.n_critics)))
-        dff_members = slice(max(start, self.n_critics) - self.n_critics, max(stop - self.n_critics, 0))
-        n_q = q_members.stop - q_members.start
-        n_dff = max(dff_members.stop - dff_members.start, 0)
+        split = min(max(start, self.n_critics), stop)  # selected Q-networks: start..split, DFFs: split..stop
+        n_q = split - start
         parts = []
         if n_q:
-            parts.append(self.ensemble(x[:n_q] if x.dim() == 3 else x, q_members))
-        if n_dff:
+            parts.append(self.ensemble(x[:n_q] if x.dim() == 3 else x, slice(start, split)))
+        if stop > split:
+            dff_members = slice(split - self.n_critics, stop - self.n_critics)
             parts.append(self.dff_ensemble(x[n_q:] if x.dim() == 3 else x, dff_members))
         return parts[0] if len(parts) == 1 else th.cat(parts, dim=1)
 
