@@ -283,7 +283,7 @@ def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plo
             f"**Configuration `{config.name}`**: {config.steps:,} gradient steps per run, an evaluation every "
             f"{config.eval_every:,} steps on {config.eval_episodes} episodes; the score of a run is the mean "
             f"D4RL-normalised score of its last {config.final_evaluations} evaluations; cells give mean ± std over "
-            "the seeds (n = number of seeds). The best cell of each row is in bold.",
+            "the seeds (n = number of seeds; the population std, ddof 0). The best cell of each row is in bold.",
             "",
             config.description,
             "",
