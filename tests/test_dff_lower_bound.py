@@ -108,9 +108,53 @@ def test_the_immediate_cost_is_the_distance_to_the_nearest_key_by_hand(pendulum_
     th.testing.assert_close(new.grad, expected, rtol=1e-4, atol=1e-5)
 
 
+def test_the_actor_dff_term_by_hand():
+    from sb3_dcrl.common.feasibility import actor_dff_term
+
+    f_max = th.tensor([-0.5, 0.2, 1.0, -0.1])
+    assert actor_dff_term(f_max).item() == pytest.approx((-0.5 + 0.2 + 1.0 - 0.1) / 4)
+    assert actor_dff_term(f_max, hinge=True).item() == pytest.approx((0.2 + 1.0) / 4)
+    # Normalised by mean|F| = 0.45 (no gradient), or by the floor when that is larger.
+    assert actor_dff_term(f_max, hinge=True, normalize_floor=0.1).item() == pytest.approx(0.3 / 0.45)
+    assert actor_dff_term(f_max, normalize_floor=2.0).item() == pytest.approx(0.15 / 2.0)
+    # The hinge passes no gradient to the feasible pairs, the plain term the same to each.
+    f_max.requires_grad_(True)
+    actor_dff_term(f_max, hinge=True).backward()
+    th.testing.assert_close(f_max.grad, th.tensor([0.0, 0.25, 0.25, 0.0]))
+
+
+@pytest.mark.parametrize("hinge", [False, True])
+def test_the_actor_loss_carries_the_chosen_dff_term(pendulum_data, pendulum_env, monkeypatch, hinge):
+    """The recorded actor loss is -(alpha / mean|Q1|) mean Q1 + lambda * mean(max_j F_j), or with dff_hinge
+    lambda * mean(relu(max_j F_j)), at the step's pi(s) (no PRDC term: nn_action_weight=0)."""
+    model = DCRL_DFG(
+        "MlpPolicy", pendulum_env, dataset=pendulum_data, dff_hinge=hinge, nn_action_weight=0.0, lambda_init=3.0, **SMALL
+    )
+    model.learn(20)
+    # DFF values centred on the batch's median, so that pairs lie on both sides of the hinge.
+    q1_and_dff = model.critic.q1_and_dff
+
+    def centred(obs, actions):
+        q1, f_values = q1_and_dff(obs, actions)
+        return q1, f_values - f_values.detach().max(dim=1).values.median()
+
+    monkeypatch.setattr(model.critic, "q1_and_dff", centred)
+    batch = model.batch_distances.next_batch(64)
+    with th.no_grad():
+        q1, f_values = model.critic.q1_and_dff(batch.observations, model.actor(batch.observations))
+    f_max = f_values.max(dim=1).values
+    assert (f_max > 0).any() and (f_max < 0).any()
+    penalty = th.relu(f_max) if hinge else f_max
+    expected = -model.alpha / q1.abs().mean() * q1.mean() + 3.0 * penalty.mean()
+    model._train_stats.clear()
+    model._actor_step(batch)
+    assert model._train_stats["train/actor_loss"][0] == pytest.approx(expected.item(), rel=1e-5, abs=1e-6)
+
+
 def test_the_actor_options_train(pendulum_data, pendulum_env):
     for options in (
         {"dff_term_normalized": True},
+        {"dff_hinge": True},
         {"cost_action_weight": 1.0},
         {"lambda_lr": 0.01, "lambda_dual": "ood_rate", "lambda_ood_target": 0.0},
     ):

@@ -67,6 +67,24 @@ def dff_loss(
     return regression + lower_bound_coef * lower, regression
 
 
+def actor_dff_term(f_max: th.Tensor, hinge: bool = False, normalize_floor: float | None = None) -> th.Tensor:
+    """The DFF term of the actor's loss, before its weight ``lambda``.
+
+    ``mean(max_j F_j(s, pi(s)))``, which pushes ``pi(s)`` toward lower ``F`` everywhere, down to the data's own
+    level ``-epsilon``; with ``hinge``, ``mean(relu(max_j F_j))``: only the pairs where the constraint
+    ``F <= 0`` is violated count, so a policy inside the tolerance is left to its Q term.
+
+    :param f_max: ``max_j F_j(s, pi(s))``, ``(B,)``
+    :param hinge: penalise only ``F > 0``
+    :param normalize_floor: when given, divide by ``mean|max_j F_j|`` (no gradient) clamped at this floor, as
+        TD3+BC divides its Q term by ``mean|Q|``
+    """
+    term = (th.relu(f_max) if hinge else f_max).mean()
+    if normalize_floor is not None:
+        term = term / f_max.abs().mean().detach().clamp(min=normalize_floor)
+    return term
+
+
 def distance_through_key(
     actions: th.Tensor, searched_actions: th.Tensor, searched_distances: th.Tensor, key_actions: th.Tensor
 ) -> th.Tensor:

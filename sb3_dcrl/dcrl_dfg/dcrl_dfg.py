@@ -24,7 +24,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
 from sb3_dcrl.common.actor_critic import DFFActorCritic, include_base_arguments
 from sb3_dcrl.common.distances import BatchDraw, TrainingBatch
-from sb3_dcrl.common.feasibility import dff_loss, distance_through_key, reachability_target
+from sb3_dcrl.common.feasibility import actor_dff_term, dff_loss, distance_through_key, reachability_target
 from sb3_dcrl.common.offline import DatasetSpec
 from sb3_dcrl.common.policies import DCRLPolicy
 from sb3_dcrl.dcrl_dfg.policies import MlpPolicy
@@ -64,6 +64,9 @@ class DCRL_DFG(DFFActorCritic):
         actions, searched exactly by a full search (0: the batch's dataset states)
     :param dff_term_normalized: divide the actor's DFF term by ``mean|max_j F_j|`` (at least epsilon, no
         gradient), as TD3+BC divides its Q term by ``mean|Q|``
+    :param dff_hinge: the actor's DFF term ``lambda * mean(relu(max_j F_j))``: only where the constraint ``F <= 0``
+        is violated (False: ``lambda * mean(max_j F_j)``, which also pushes a feasible ``pi(s)`` deeper into the
+        data, down to its level ``-epsilon``)
     :param cost_action_weight: weight of the exact immediate cost ``relu(h(s, pi(s)))`` in the actor loss,
         differentiable through the nearest dataset key of the batch (0: off)
     :param lambda_dual: what dual ascent on lambda (``lambda_lr > 0``) drives to zero: ``"dff"``, the mean of
@@ -87,6 +90,7 @@ class DCRL_DFG(DFFActorCritic):
     dff_lower_bound_uniform = 0.0
     dff_lower_bound_state_noise = 0.0
     dff_term_normalized = False
+    dff_hinge = False
     cost_action_weight = 0.0
     lambda_dual = "dff"
     lambda_ood_target = 0.05
@@ -103,6 +107,7 @@ class DCRL_DFG(DFFActorCritic):
         "dff_lower_bound_state_noise",
         "dff_lower_bound_freq",
         "dff_term_normalized",
+        "dff_hinge",
         "skip_dominated_next_queries",
         "skip_dominated_lower_bound_queries",
         "lambda_dual",
@@ -128,6 +133,7 @@ class DCRL_DFG(DFFActorCritic):
         lambda_ood_target: float = 0.05,
         skip_dominated_lower_bound_queries: bool = True,
         dff_lower_bound_freq: int = 1,
+        dff_hinge: bool = False,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -160,6 +166,7 @@ class DCRL_DFG(DFFActorCritic):
         self.lambda_ood_target = lambda_ood_target
         self.skip_dominated_lower_bound_queries = skip_dominated_lower_bound_queries
         self.dff_lower_bound_freq = dff_lower_bound_freq
+        self.dff_hinge = dff_hinge
         self._lower_bound_draws = 0
         super().__init__(policy, env, dataset=dataset, _init_setup_model=_init_setup_model, **kwargs)
 
@@ -304,10 +311,8 @@ class DCRL_DFG(DFFActorCritic):
                 th.zeros(len(actions), device=actions.device),
             )
         q_weight = self.alpha / q1.abs().mean().detach().clamp(min=1e-6)
-        f_term = f_max.mean()
-        if self.dff_term_normalized:
-            # Like TD3+BC's alpha / mean|Q|: the DFF term at unit scale, whatever the size of epsilon and d_max.
-            f_term = f_term / f_max.abs().mean().detach().clamp(min=self.epsilon_)
+        # dff_term_normalized: like TD3+BC's alpha / mean|Q|, the DFF term at unit scale whatever epsilon and d_max.
+        f_term = actor_dff_term(f_max, self.dff_hinge, self.epsilon_ if self.dff_term_normalized else None)
         actor_loss = -q_weight * q1.mean() + self.lambda_ * f_term
         if self.nn_action_weight > 0.0 or self.cost_action_weight > 0.0:
             nn_actions = self.replay_buffer._tensors["actions"][batch.nearest]  # type: ignore[union-attr]
