@@ -121,6 +121,9 @@ def test_the_actor_dff_term_by_hand():
     f_max.requires_grad_(True)
     actor_dff_term(f_max, hinge=True).backward()
     th.testing.assert_close(f_max.grad, th.tensor([0.0, 0.25, 0.25, 0.0]))
+    f_max.grad = None
+    actor_dff_term(f_max).backward()
+    th.testing.assert_close(f_max.grad, th.full((4,), 0.25))
 
 
 @pytest.mark.parametrize("hinge", [False, True])
