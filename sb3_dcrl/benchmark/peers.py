@@ -167,7 +167,7 @@ def read_evaluations(run_dir: str | Path) -> list[dict[str, Any]]:
 
 def write_result(run_dir: str | Path, result: dict[str, Any]) -> None:
     """Mark a run finished: ``result.json`` holds its settings and summary (written last, atomically)."""
-    _write_atomically(Path(run_dir) / RESULT_FILE, json.dumps(result, indent=2))
+    write_atomically(Path(run_dir) / RESULT_FILE, json.dumps(result, indent=2))
 
 
 def read_result(run_dir: str | Path) -> dict[str, Any] | None:
@@ -180,7 +180,7 @@ def write_evaluations(run_dir: str | Path, records: Sequence[dict[str, Any]]) ->
     """Replace the run log by ``records`` (atomically): a resumed run starts from its checkpoint's evaluations."""
     path = Path(run_dir) / EVALUATIONS_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
-    _write_atomically(path, "".join(json.dumps(r) + "\n" for r in records))
+    write_atomically(path, "".join(json.dumps(r) + "\n" for r in records))
 
 
 def reset_run(run_dir: str | Path, keep_settings: bool = False) -> Path | None:
@@ -215,7 +215,7 @@ CHECKPOINT_FILE = "checkpoint.json"
 CHECKPOINT_DIR = "checkpoints"
 
 
-def _write_atomically(path: Path, text: str) -> None:
+def write_atomically(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename: a reader sees the old or the new file whole."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     with tmp.open("w") as f:
@@ -247,7 +247,7 @@ def write_checkpoint(
     save(prefix)
     files = sorted(p.name for p in folder.glob(prefix.name + ".*"))
     record = {"step": int(step), "files": files, "seconds": float(seconds), "evaluations": list(evaluations)}
-    _write_atomically(Path(run_dir) / CHECKPOINT_FILE, json.dumps(record))
+    write_atomically(Path(run_dir) / CHECKPOINT_FILE, json.dumps(record))
     for path in folder.iterdir():
         if path.name not in files:
             path.unlink()

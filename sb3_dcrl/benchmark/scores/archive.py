@@ -53,7 +53,7 @@ def _copy_changed(source: Path, target: Path) -> bool:
             continue
         text = here.read_text()
         if not there.is_file() or there.read_text() != text:
-            peers._write_atomically(there, text)
+            peers.write_atomically(there, text)
             changed = True
     return changed
 

@@ -91,7 +91,7 @@ def measure_support(
 def write_support(folder: str | Path, class_name: str, env_id: str, data: Any) -> dict[str, Any]:
     """Measure a run folder (:func:`measure_support`) and store the result in its :data:`SUPPORT_FILE`."""
     support = measure_support(folder, class_name, env_id, data)
-    peers._write_atomically(Path(folder) / SUPPORT_FILE, json.dumps(support, indent=1))
+    peers.write_atomically(Path(folder) / SUPPORT_FILE, json.dumps(support, indent=1))
     return support
 
 
