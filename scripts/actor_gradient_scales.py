@@ -1,0 +1,113 @@
+"""How strongly each term of DCRL_DFG's actor loss pulls the action, at the end of the scores grid's runs.
+
+For the final checkpoint of each finished grid run (``<out>/runs/<dataset>/<algo>/<budget>/seed<k>``), at
+``--states`` dataset states drawn with a fixed seed and the policy's own action ``a = pi(s)``, the mean over
+the states of the norm of each term's gradient in ``a``, per state (the loss's means undone):
+
+- ``q_term``: ``(alpha / mean|Q1|) * Q1(s, a)``, the normalised Q term (ascended);
+- ``dff_term``: ``lambda * F(s, a)`` or, for a run with ``dff_hinge``, ``lambda * relu(F(s, a))``, where
+  ``F = max_j F_j`` (descended); ``dff_slope`` is ``lambda * |dF/da|`` whatever the hinge;
+- ``prdc_term``: ``nn_action_weight * ||a - a_nn||^2``, with ``a_nn`` the action of the exact nearest key.
+
+Also the cosine between the Q term's ascent and the DFF's descent, the mean of ``F``, the share with
+``F > 0`` and the share of pairs farther than epsilon from the data (exact). A ratio ``dff_term / q_term``
+far above 1 says that the DFF term, not Q, sets the action.
+
+    python scripts/actor_gradient_scales.py --runs /work/runs/scores-cpu-100k --algos dcrl_dfg dfg_hinge \\
+        --out docs/_static/actor_gradient_scales.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+from sb3_dcrl import DCRL_DFG
+from sb3_dcrl.common.checkpoint import load_checkpoint
+from sb3_dcrl.datasets import load_dataset
+
+#: The grid's datasets and their environments.
+ENVS = {
+    "hopper-medium-v5": "Hopper-v5",
+    "hopper-medium-replay-v5": "Hopper-v5",
+    "halfcheetah-medium-v5": "HalfCheetah-v5",
+    "walker2d-medium-v5": "Walker2d-v5",
+}
+
+
+def final_checkpoint(run: Path) -> Path | None:
+    """Prefix of the run's last checkpoint, once the run has finished (``result.json``)."""
+    pointer = run / "checkpoint.json"
+    if not (run / "result.json").is_file() or not pointer.is_file():
+        return None
+    step = json.loads(pointer.read_text())["step"]
+    prefix = run / "checkpoints" / f"step{step:09d}"
+    return prefix if Path(f"{prefix}.zip").is_file() else None
+
+
+def gradient_scales(model: DCRL_DFG, observations: np.ndarray) -> dict[str, float]:
+    """The per-state gradient norms of the actor loss's terms at ``pi(s)`` (see the module docstring)."""
+    obs = th.as_tensor(observations, dtype=th.float32, device=model.device)
+    actions = model.actor(obs).detach().requires_grad_(True)
+    q1, f_values = model.critic.q1_and_dff(obs, actions)
+    f_max = f_values.max(dim=1).values
+    q_weight = model.alpha / q1.abs().mean().detach().clamp(min=1e-6)
+    grad_q = th.autograd.grad((q_weight * q1).sum(), actions, retain_graph=True)[0]
+    grad_f = th.autograd.grad((model.lambda_ * f_max).sum(), actions)[0]
+    active = (f_max > 0).float()[:, None] if model.dff_hinge else th.ones_like(f_max)[:, None]
+    distances, nearest = model.constraint.query_scaled(observations, actions.detach().cpu().numpy())
+    nn_actions = th.as_tensor(model.constraint.scaled_actions[nearest], device=model.device)
+    grad_prdc = 2.0 * model.nn_action_weight * (actions.detach() - nn_actions)
+    f_max = f_max.detach()
+    return {
+        "q_term": float(grad_q.norm(dim=1).mean()),
+        "dff_term": float((active * grad_f).norm(dim=1).mean()),
+        "dff_slope": float(grad_f.norm(dim=1).mean()),
+        "prdc_term": float(grad_prdc.norm(dim=1).mean()),
+        "cos_q_ascent_dff_descent": float(th.nn.functional.cosine_similarity(grad_q, -grad_f, dim=1).mean()),
+        "f_mean": float(f_max.mean()),
+        "f_positive": float((f_max > 0).float().mean()),
+        "ood_rate": float((distances > model.epsilon_).mean()),
+        "lambda": float(model.lambda_),
+        "epsilon": float(model.epsilon_),
+    }
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--runs", type=Path, required=True, help="the grid's results folder (its --out)")
+    parser.add_argument("--algos", nargs="+", default=["dcrl_dfg"], help="grid algorithms (DCRL_DFG runs)")
+    parser.add_argument("--datasets", nargs="+", default=list(ENVS), help="grid datasets")
+    parser.add_argument("--budget", default="steps100000-every5000-ep10", help="the budget folder of the runs")
+    parser.add_argument("--states", type=int, default=4096, help="dataset states drawn (seed 0)")
+    parser.add_argument("--out", type=Path, default=None, help="write the rows here as JSON")
+    args = parser.parse_args(argv)
+    th.set_num_threads(1)
+    rows: list[dict[str, Any]] = []
+    for dataset_name in args.datasets:
+        data = None
+        for algo in args.algos:
+            for run in sorted((args.runs / "runs" / dataset_name / algo / args.budget).glob("seed*")):
+                prefix = final_checkpoint(run)
+                if prefix is None:
+                    continue
+                data = data if data is not None else load_dataset(dataset_name)
+                model = load_checkpoint(DCRL_DFG, prefix, env=gym.make(ENVS[dataset_name]), dataset=data)
+                draw = np.random.default_rng(0).choice(len(data.observations), args.states, replace=False)
+                row = {"dataset": dataset_name, "algo": algo, "seed": int(run.name.removeprefix("seed"))}
+                row |= gradient_scales(model, data.observations[draw])
+                print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
+                rows.append(row)
+    if args.out is not None:
+        args.out.write_text(json.dumps(rows, indent=1) + "\n")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
