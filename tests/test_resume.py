@@ -320,3 +320,56 @@ def test_a_grid_killed_mid_run_finishes_without_redoing_or_losing_work(toycar_fi
     assert bc_result.stat().st_mtime_ns == finished_at
     assert [e["step"] for e in peers.read_evaluations(dfg)] == [10, 20, 30, 40, 50, 60]
     assert peers.read_result(dfg)["resumed_at"] >= 20
+
+
+def test_a_finished_run_of_the_same_training_under_another_name_is_reused(toycar_file, tmp_path):
+    """A screened variant that becomes the default fills the default's cells without training, and the old
+    default's runs fill the variant that now names them; nothing measured is lost on the way."""
+    probe = config_for(toycar_file, ["dcrl_dfg"])
+    (probe_cell,), _ = grid.plan_cells(probe, tmp_path, None)
+    hinge_now = bs.run_settings(probe, probe_cell.info, "dcrl_dfg", 0)["defaults"]["dff_hinge"]
+    variants = {
+        "dfg_screened": {"class": "DCRL_DFG", "kwargs": {"dff_hinge": hinge_now}},
+        "dfg_old_default": {"class": "DCRL_DFG", "kwargs": {"dff_hinge": not hinge_now}},
+    }
+    config = config_for(toycar_file, ["dcrl_dfg", "dfg_old_default"], variants=variants)
+    cells, _ = grid.plan_cells(config, tmp_path, None)
+    default_cell, old_cell = cells
+
+    def stored(algo: str, hyperparameters: dict) -> dict:
+        """Settings as a run started before the default changed wrote them."""
+        now = bs.run_settings(config, default_cell.info, "dcrl_dfg", 0)
+        defaults = {**now["defaults"], "dff_hinge": not hinge_now}
+        return {**now, "algo": algo, "hyperparameters": hyperparameters, "defaults": defaults}
+
+    screened_folder = default_cell.folder.parent.parent.parent / "dfg_screened" / default_cell.folder.parent.name / "seed0"
+    for folder, settings, returns in (
+        (default_cell.folder, stored("dcrl_dfg", {}), [1.0]),
+        (screened_folder, stored("dfg_screened", {"dff_hinge": hinge_now}), [2.0]),
+    ):
+        bs.store.start_or_resume(folder, settings, "DCRL_DFG")
+        peers.append_evaluation(folder, 10, returns, 1.0)
+        peers.write_result(folder, {"settings": settings, "reference_scores": [0.0, 1.0]})
+    # Neither cell is finished under today's settings: the old default's run trained the other value.
+    todo, finished = grid.plan_cells(config, tmp_path, None)
+    assert finished == 0 and [c.algo for c in todo] == ["dcrl_dfg", "dfg_old_default"]
+    now = bs.run_settings(config, default_cell.info, "dcrl_dfg", 0)
+    assert bs.store.find_twin(default_cell.folder, now, "DCRL_DFG") == screened_folder
+    # A run of another seed, or of another class, is never a twin.
+    other_seed = {**bs.run_settings(config, default_cell.info, "dcrl_dfg", 1), "algo": "x"}
+    assert not bs.store.settings_compatible(stored("x", {"dff_hinge": hinge_now}), other_seed, "DCRL_DFG", False)
+    dfi_cell = bs.run_settings(config, default_cell.info, "dcrl_dfi", 0)
+    assert not bs.store.settings_compatible(stored("x", {"dff_hinge": hinge_now}), dfi_cell, "DCRL_DFI", False)
+
+    assert grid.reuse_twins(config, todo) == []
+    assert grid.plan_cells(config, tmp_path, None) == ([], 2)
+    for cell, source, returns in ((default_cell, "dfg_screened", [2.0]), (old_cell, "dcrl_dfg", [1.0])):
+        result = peers.read_result(cell.folder)
+        assert result["settings"] == bs.run_settings(config, cell.info, cell.algo, 0)
+        assert result["reused_from"]["algo"] == source
+        assert [e["returns"] for e in peers.read_evaluations(cell.folder)] == [returns]
+    # The default's folder keeps its old run aside; the twins themselves are untouched.
+    (kept,) = (default_cell.folder / peers.SUPERSEDED_DIR).iterdir()
+    assert json.loads((kept / peers.RESULT_FILE).read_text())["settings"]["defaults"]["dff_hinge"] is (not hinge_now)
+    assert peers.read_result(screened_folder)["settings"]["algo"] == "dfg_screened"
+    assert not list(default_cell.folder.parent.glob(".*reused"))

@@ -24,6 +24,7 @@ from sb3_dcrl.benchmark.scores.config import PEER_PYTHON_ENV, ScoresConfig, algo
 from sb3_dcrl.benchmark.scores.report import collect_results
 from sb3_dcrl.benchmark.scores.store import (
     claim_run,
+    find_twin,
     in_package_classes,
     is_finished,
     load_in_package,
@@ -31,7 +32,9 @@ from sb3_dcrl.benchmark.scores.store import (
     run_dir,
     run_settings,
     save_in_package,
+    stage_twin,
     start_or_resume,
+    take_over_twin,
 )
 
 
@@ -243,6 +246,31 @@ def plan_cells(config: ScoresConfig, out: str | Path, peer_python: str | None) -
     return todo, finished
 
 
+def reuse_twins(config: ScoresConfig, todo: list[Cell]) -> list[Cell]:
+    """Fill the in-package cells of ``todo`` that a finished run of another algorithm already trained
+    (:func:`~sb3_dcrl.benchmark.scores.store.find_twin`: a screened variant that became the default, or the
+    old default that a variant now names) with a copy of that run; returns the cells still to train.
+
+    Every twin is copied before any cell's folder changes, so that one cell's twin may be another's old run.
+    """
+    pairs = []
+    for cell in todo:
+        class_name = class_of(cell.algo, config)
+        if class_name is None:
+            continue
+        settings = run_settings(config, cell.info, cell.algo, cell.seed)
+        twin = find_twin(cell.folder, settings, class_name)
+        if twin is not None and claim_run(cell.folder) is None:
+            pairs.append((cell, twin, settings, stage_twin(cell.folder, twin)))
+    for cell, twin, settings, staged in pairs:
+        try:
+            take_over_twin(cell.folder, twin, settings, staged)
+        finally:
+            release_run(cell.folder)
+    reused = {id(cell) for cell, *_ in pairs}
+    return [cell for cell in todo if id(cell) not in reused]
+
+
 def class_of(algo: str, config: ScoresConfig) -> str | None:
     """The in-package class of an algorithm, ``None`` for a d3rlpy peer."""
     return algorithm_spec(algo, config)["class"] if is_in_package(algo, config) else None
@@ -365,7 +393,12 @@ def run_scores(
     sync = functools.partial(sync_with_archive, out, archive)
     sync()
     todo, finished = plan_cells(config, out, peer_python)
-    print(f"[scores] {config.name}: {len(todo)} runs to do, {finished} already finished (reused) in {out}")
+    planned = len(todo)
+    todo = reuse_twins(config, todo)
+    if len(todo) < planned:
+        sync()
+    twins = f", {planned - len(todo)} copied from the same training under another name" if len(todo) < planned else ""
+    print(f"[scores] {config.name}: {len(todo)} runs to do, {finished} already finished (reused){twins} in {out}")
     failures = [] if failures is None else failures
     if launcher == "ray":
         from sb3_dcrl.benchmark.scores.ray_launcher import run_cells

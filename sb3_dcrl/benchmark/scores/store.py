@@ -12,6 +12,7 @@ from __future__ import annotations
 import inspect
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -97,28 +98,89 @@ def _read_settings(settings: dict[str, Any], class_name: str | None) -> dict[str
     return {**settings, "defaults": {k: v for k, v in settings["defaults"].items() if k not in unread}}
 
 
-def settings_compatible(stored: dict[str, Any], current: dict[str, Any], class_name: str | None = None) -> bool:
+def effective_arguments(settings: dict[str, Any], class_name: str) -> dict[str, Any]:
+    """The arguments an in-package run trains with: its class defaults (those it reads, :func:`unread_defaults`)
+    overlaid by its keyword arguments."""
+    read = _read_settings(settings, class_name)
+    return {**read.get("defaults", {}), **read.get("hyperparameters", {})}
+
+
+def settings_compatible(
+    stored: dict[str, Any], current: dict[str, Any], class_name: str | None = None, same_algorithm: bool = True
+) -> bool:
     """Whether a run stored with ``stored`` settings is the run that ``current`` would make.
 
-    Equal settings are; so are settings that differ only by in-package defaults added since the run
-    started, each at the value its class keeps for models saved before it existed (the class attribute
-    of that name): the stored run trained as that value trains. Any other difference is a different run.
-
-    Defaults the run never reads (:func:`unread_defaults`) do not count.
+    Equal settings are. For an in-package class, so are settings whose *effective* arguments
+    (:func:`effective_arguments`) are equal, or differ only by arguments added since the run started, each
+    at the value its class keeps for models saved before it existed (the class attribute of that name):
+    the stored run trained as that value trains. A default that became a keyword argument, or the reverse,
+    changes nothing. Any other difference is a different run.
 
     :param class_name: the in-package class of the run (``None``: a peer, whose settings must be equal)
+    :param same_algorithm: ``False`` ignores the algorithm's name, to find a finished run of another
+        algorithm (a variant that became the default) that is the same training (:func:`find_twin`)
     """
-    stored, current = _read_settings(stored, class_name), _read_settings(current, class_name)
-    if stored == current:
-        return True
-    if class_name is None or {k: v for k, v in stored.items() if k != "defaults"} != {
-        k: v for k, v in current.items() if k != "defaults"
-    }:
+    if class_name is None:
+        return stored == current
+
+    def fixed(settings: dict[str, Any]) -> dict[str, Any]:
+        ignored = {"defaults", "hyperparameters"} | (set() if same_algorithm else {"algo"})
+        return {k: v for k, v in settings.items() if k not in ignored}
+
+    if fixed(stored) != fixed(current):
         return False
-    then, now = stored.get("defaults", {}), current.get("defaults", {})
+    then, now = effective_arguments(stored, class_name), effective_arguments(current, class_name)
     if set(then) - set(now) or any(then[k] != now[k] for k in then):
         return False
     return all(is_legacy_default(class_name, key, now[key]) for key in set(now) - set(then))
+
+
+def find_twin(folder: Path, settings: dict[str, Any], class_name: str) -> Path | None:
+    """A finished run of another algorithm, same dataset, budget and seed, that is the training ``settings``
+    describe (:func:`settings_compatible` without the name): a variant that has since become the default,
+    or the old default that a variant now names. ``None`` if there is none.
+
+    :param folder: the run's own folder (:func:`run_dir`); its siblings are searched
+    """
+    seed, budget, algorithms = folder.name, folder.parent.name, folder.parent.parent.parent
+    for other in sorted(algorithms.iterdir()) if algorithms.is_dir() else []:
+        candidate = other / budget / seed
+        if candidate == folder:
+            continue
+        done = peers.read_result(candidate)
+        if done is not None and settings_compatible(done.get("settings", {}), settings, class_name, False):
+            return candidate
+    return None
+
+
+def take_over_twin(folder: Path, twin: Path, settings: dict[str, Any], staged: Path) -> None:
+    """Make ``folder`` the finished run copied to ``staged`` from ``twin`` (:func:`stage_twin`): the run that was
+    there moves to ``superseded/``, and ``result.json`` takes ``settings``, with the twin's own under
+    ``reused_from``. Hold the folder's lock (:func:`claim_run`)."""
+    moved = peers.reset_run(folder)
+    done = peers.read_result(staged)
+    assert done is not None
+    (staged / peers.RESULT_FILE).unlink()
+    for path in staged.iterdir():
+        os.replace(path, folder / path.name)
+    staged.rmdir()
+    (folder / SETTINGS_FILE).write_text(json.dumps(settings, indent=1))
+    source = {"algo": done.get("settings", {}).get("algo"), "folder": str(twin), "settings": done.get("settings")}
+    peers.write_result(folder, {**done, "settings": settings, "reused_from": source})
+    kept = f"; the run it replaces is kept in {moved}" if moved is not None else ""
+    print(f"[scores] {folder}: the same training as the finished run {twin}, reused{kept}")
+
+
+def stage_twin(folder: Path, twin: Path) -> Path:
+    """Copy the finished run ``twin`` (without its ``superseded/`` runs and lock) next to ``folder``; returns the copy.
+
+    Every twin is copied before any folder is replaced (:func:`take_over_twin`): one cell's twin may be another
+    cell's old run.
+    """
+    staged = folder.parent / f".{folder.name}.reused"
+    shutil.rmtree(staged, ignore_errors=True)
+    shutil.copytree(twin, staged, ignore=shutil.ignore_patterns(peers.SUPERSEDED_DIR, LOCK_FILE))
+    return staged
 
 
 def is_legacy_default(class_name: str, name: str, value: Any) -> bool:
