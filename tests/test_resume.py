@@ -45,6 +45,7 @@ def config_for(path: Path, algorithms: list[str], **overrides) -> bs.ScoresConfi
         "variants": {
             "dfg_sync": {"class": "DCRL_DFG", "kwargs": {"prefetch": False}},
             "dfg_prefetch": {"class": "DCRL_DFG", "kwargs": {"prefetch": True}},
+            "dfg_dual": {"class": "DCRL_DFG", "kwargs": {"prefetch": False, "lambda_lr": 0.05}},
             "dfi_sync": {
                 "class": "DCRL_DFI",
                 "kwargs": {
@@ -130,6 +131,17 @@ def test_a_stopped_run_resumes_to_the_same_networks_and_evaluations(toycar_file,
     first, second = policy_tensors(final_model(done)), policy_tensors(final_model(folder))
     assert first.keys() == second.keys() and len(first) > 10
     assert all(th.equal(first[k], second[k]) for k in first), "resumed networks differ from the uninterrupted run"
+
+
+def test_each_evaluation_keeps_lambda_where_dual_ascent_moves_it(toycar_file, tmp_path):
+    config = config_for(toycar_file, ["dfg_dual", "bc"])
+    bs.run_scores(config, tmp_path, progress=False)
+    folder = bs.run_dir(tmp_path, config, "toycar-resume", "dfg_dual", 0)
+    lambdas = [e["lambda"] for e in peers.read_evaluations(folder)]
+    assert len(lambdas) == 3 and len(set(lambdas)) == 3 and lambdas[0] != 1.0
+    with zipfile.ZipFile(final_model(folder)) as archive:
+        assert json.loads(archive.read("data"))["lambda_"] == lambdas[-1]
+    assert all("lambda" not in e for e in peers.read_evaluations(bs.run_dir(tmp_path, config, "toycar-resume", "bc", 0)))
 
 
 def test_with_prefetch_the_resumed_run_is_the_same_too(toycar_file, tmp_path):

@@ -147,9 +147,15 @@ PEER_ALGORITHMS: dict[str, dict[str, Any]] = {
 
 
 # ---------------------------------------------------------------------------------------------- run log
-def append_evaluation(run_dir: str | Path, step: int, returns: Sequence[float], seconds: float) -> dict[str, Any]:
-    """Append one evaluation (gradient ``step``, per-episode ``returns``, training wall ``seconds``) to the run log."""
+def append_evaluation(
+    run_dir: str | Path, step: int, returns: Sequence[float], seconds: float, **extra: float
+) -> dict[str, Any]:
+    """Append one evaluation (gradient ``step``, per-episode ``returns``, training wall ``seconds``) to the run log.
+
+    :param extra: training values at this step to keep beside it (an in-package run's ``lambda``)
+    """
     record = {"step": int(step), "returns": [float(r) for r in returns], "seconds": float(seconds)}
+    record.update((name, float(value)) for name, value in extra.items())
     path = Path(run_dir) / EVALUATIONS_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a") as f:

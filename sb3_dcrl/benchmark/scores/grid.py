@@ -154,7 +154,9 @@ def train_in_package(
 
         returns = peers.evaluate_returns(predict, info.env_id, config.eval_episodes, peers.evaluation_seed(seed, evaluation))
         step = (evaluation + 1) * config.eval_every
-        evaluations.append(peers.append_evaluation(folder, step, returns, train_seconds))
+        # lambda moves under dual ascent: kept per evaluation, so a screen can read its course.
+        extra = {"lambda": model.lambda_} if hasattr(model, "lambda_") else {}
+        evaluations.append(peers.append_evaluation(folder, step, returns, train_seconds, **extra))
         if step % checkpoint_every == 0 or step == config.steps:
             peers.write_checkpoint(folder, step, functools.partial(save_in_package, model), evaluations, train_seconds)
         _progress(bar, config.eval_every, evaluations[-1], info)
