@@ -308,7 +308,9 @@ def test_every_packaged_configuration_loads_and_the_100k_grid_is_as_specified():
     grid = bs.load_config("cpu-100k")
     assert (grid.steps, grid.eval_every, grid.eval_episodes, grid.final_evaluations) == (100_000, 5000, 10, 3)
     assert grid.datasets[:4] == ["hopper-medium-v5", "hopper-medium-replay-v5", "halfcheetah-medium-v5", "walker2d-medium-v5"]
-    assert set(grid.algorithms) == {"dcrl_dfg", "dcrl_dfi", "prdc_ablation", "bc", "td3_plus_bc", "iql", "prdc"}
+    assert set(grid.algorithms) == {"dcrl_dfg", "dfg_plain", "dcrl_dfi", "prdc_ablation", "bc", "td3_plus_bc", "iql", "prdc"}
+    # The earlier default (the plain DFF term) is kept as a row, one argument away from the default.
+    assert grid.variants["dfg_plain"]["kwargs"] == {"dff_hinge": False}
     assert len(grid.seeds) >= 2 and grid.notes
     screen = bs.load_config("toycar-screen")
     assert set(screen.variants) <= set(screen.algorithms)

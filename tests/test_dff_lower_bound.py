@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import zipfile
+
 import numpy as np
 import pytest
 import torch as th
@@ -275,3 +278,31 @@ def test_a_lower_bound_every_second_step_weighs_it_twice(pendulum_data, pendulum
             dff_lower_bound_noise=0.0,
             dff_lower_bound_state_noise=0.0,
         )
+
+
+def _without(path, out, names):
+    """A copy of an SB3 zip whose ``data`` lacks ``names``: a model saved before those options existed."""
+    with zipfile.ZipFile(path) as source, zipfile.ZipFile(out, "w") as target:
+        for item in source.infolist():
+            content = source.read(item.filename)
+            if item.filename == "data":
+                content = json.dumps({k: v for k, v in json.loads(content).items() if k not in names}).encode()
+            target.writestr(item, content)
+
+
+def test_the_hinge_is_the_default_and_a_model_saved_before_an_option_loads_as_it_trained(
+    pendulum_data, pendulum_env, tmp_path
+):
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **SMALL)
+    assert model.dff_hinge is True and DCRL_DFG.legacy_defaults()["dff_hinge"] is False
+    model.save(tmp_path / "now.zip")
+    assert DCRL_DFG.load(tmp_path / "now.zip", env=pendulum_env).dff_hinge is True
+    # SB3 would build the older model with today's defaults; it takes the values it trained with instead.
+    _without(tmp_path / "now.zip", tmp_path / "older.zip", {"dff_hinge", "dff_lower_bound_noise"})
+    for path in (tmp_path / "older.zip", tmp_path / "older"):  # SB3 also finds the file without its suffix
+        older = DCRL_DFG.load(path, env=pendulum_env)
+        assert older.dff_hinge is False and older.dff_lower_bound_noise == 0.0
+        assert older.dff_lower_bound_state_noise == model.dff_lower_bound_state_noise == 1.0  # saved: kept
+    with (tmp_path / "older.zip").open("rb") as stream:
+        assert DCRL_DFG.load(stream, env=pendulum_env).dff_hinge is False
+    assert DCRL_DFG.load(tmp_path / "older.zip", env=pendulum_env, dff_hinge=True).dff_hinge is True  # asked for

@@ -11,10 +11,13 @@
 
 from __future__ import annotations
 
+import inspect
 import io
+import json
 import pathlib
 import sys
 import time
+import zipfile
 from collections import defaultdict
 from typing import Any, TypeVar
 
@@ -382,6 +385,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             takes (an ``OfflineDataset``, a path or a registered name) and attaches it (:meth:`set_dataset`)
         """
         dataset = kwargs.pop("dataset", None)
+        saved = _saved_attribute_names(path)
         if safe:
             from sb3_dcrl.common.save_util import safe_custom_objects
 
@@ -395,6 +399,50 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             force_reset=force_reset,
             **kwargs,
         )
+        # SB3 builds the model with today's constructor defaults: an option the file predates takes the value
+        # its class keeps for such models (a class attribute), so that the model trains on as it did.
+        missing = {} if saved is None else {k: v for k, v in cls.legacy_defaults().items() if k not in saved}
+        for name, value in missing.items():
+            if name not in kwargs:
+                setattr(model, name, value)
         if dataset is not None:
             model.set_dataset(dataset)
         return model  # type: ignore[return-value]
+
+    @classmethod
+    def legacy_defaults(cls) -> dict[str, Any]:
+        """The constructor options whose class attribute keeps, for models saved before the option existed, the
+        behaviour they had (:meth:`load` sets it on such a model), by name."""
+        names: set[str] = set()
+        for klass in cls.__mro__:
+            if klass.__module__.startswith("sb3_dcrl."):
+                names |= set(inspect.signature(klass).parameters)
+        return {
+            name: vars(klass)[name]
+            for name in sorted(names)
+            for klass in reversed(cls.__mro__)
+            if klass.__module__.startswith("sb3_dcrl.") and name in vars(klass) and not callable(vars(klass)[name])
+        }
+
+
+def _saved_attribute_names(path: str | pathlib.Path | io.BufferedIOBase) -> set[str] | None:
+    """The names of the attributes an SB3 zip saves (the keys of its ``data`` entry), read without unpickling;
+    ``None`` when they cannot be read (SB3's load then says what is wrong). A stream is left where it was; a path
+    without its ``.zip`` is found as SB3 finds it."""
+    if isinstance(path, io.BufferedIOBase):
+        start = path.tell()
+        try:
+            with zipfile.ZipFile(path) as archive:
+                return set(json.loads(archive.read("data")))
+        except (KeyError, OSError, ValueError, zipfile.BadZipFile):
+            return None
+        finally:
+            path.seek(start)
+    for candidate in (pathlib.Path(path), pathlib.Path(f"{path}.zip")):
+        if candidate.is_file():
+            try:
+                with zipfile.ZipFile(candidate) as archive:
+                    return set(json.loads(archive.read("data")))
+            except (KeyError, OSError, ValueError, zipfile.BadZipFile):
+                return None
+    return None

@@ -65,8 +65,9 @@ class DCRL_DFG(DFFActorCritic):
     :param dff_term_normalized: divide the actor's DFF term by ``mean|max_j F_j|`` (at least epsilon, no
         gradient), as TD3+BC divides its Q term by ``mean|Q|``
     :param dff_hinge: the actor's DFF term ``lambda * mean(relu(max_j F_j))``: only where the constraint ``F <= 0``
-        is violated (False: ``lambda * mean(max_j F_j)``, which also pushes a feasible ``pi(s)`` deeper into the
-        data, down to its level ``-epsilon``)
+        is violated (the default since the 100k-step screen, docs/dcrl_dfg.md). False: ``lambda * mean(max_j F_j)``,
+        the first wording, which also pushes a feasible ``pi(s)`` deeper into the data, down to its level
+        ``-epsilon`` (models saved before the option existed train so)
     :param cost_action_weight: weight of the exact immediate cost ``relu(h(s, pi(s)))`` in the actor loss,
         differentiable through the nearest dataset key of the batch (0: off)
     :param lambda_dual: what dual ascent on lambda (``lambda_lr > 0``) drives to zero: ``"dff"``, the mean of
@@ -133,7 +134,7 @@ class DCRL_DFG(DFFActorCritic):
         lambda_ood_target: float = 0.05,
         skip_dominated_lower_bound_queries: bool = True,
         dff_lower_bound_freq: int = 1,
-        dff_hinge: bool = False,
+        dff_hinge: bool = True,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
