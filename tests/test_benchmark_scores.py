@@ -316,6 +316,34 @@ def test_every_packaged_configuration_loads_and_the_100k_grid_is_as_specified():
     assert set(screen.variants) <= set(screen.algorithms)
 
 
+def test_a_configuration_takes_its_base_protocol_and_replaces_what_it_states(tmp_path):
+    base = bs.load_config("cpu-100k")
+    screen = bs.load_config("screen-hinge")
+    assert (screen.steps, screen.eval_every, screen.eval_episodes, screen.final_evaluations, screen.checkpoint_every) == (
+        base.steps,
+        base.eval_every,
+        base.eval_episodes,
+        base.final_evaluations,
+        base.checkpoint_every,
+    )
+    assert screen.name == "screen-hinge" and screen.algorithms == ["dfg_plain", "dcrl_dfg", "prdc_ablation", "bc"]
+    # A file's own variants join the base's (the file wins a name both give), and a base may be a file beside it.
+    own = {"class": "DCRL_DFG", "kwargs": {"beta": 1.0}}
+    (tmp_path / "mine.json").write_text(
+        json.dumps({"name": "mine", "base": "scores-quick.json", "seeds": [7], "variants": {"v": own}, "algorithms": ["v"]})
+    )
+    (tmp_path / "scores-quick.json").write_text(json.dumps({**json.loads((bs.CONFIG_DIR / "scores-quick.json").read_text())}))
+    mine = bs.load_config(tmp_path / "mine.json")
+    quick = bs.load_config("quick")
+    assert mine.seeds == [7] and mine.steps == quick.steps and mine.datasets == quick.datasets
+    assert mine.variants["v"]["kwargs"] == {"beta": 1.0}
+    assert bs.load_config("screen-dual").variants.keys() == {"dfg_plain", "dfg_dual"}
+    (tmp_path / "a.json").write_text(json.dumps({"name": "a", "base": "b.json"}))
+    (tmp_path / "b.json").write_text(json.dumps({"name": "b", "base": "a.json"}))
+    with pytest.raises(ValueError, match="its own base"):
+        bs.load_config(tmp_path / "a.json")
+
+
 def test_variants_are_checked_and_labelled():
     with pytest.raises(ValueError, match="new name"):
         bs.ScoresConfig("x", ["d"], ["bc"], [0], 10, 5, 1, 1, variants={"bc": {"class": "DCRL_DFG"}})

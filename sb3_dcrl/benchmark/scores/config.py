@@ -126,13 +126,38 @@ def dataset_label(spec: str) -> str:
 
 
 def load_config(spec: str | Path, **overrides: Any) -> ScoresConfig:
-    """A packaged configuration by name (``quick``, ``cpu``, ``gpu``) or a JSON file; ``overrides`` replace fields."""
+    """A packaged configuration by name (``quick``, ``cpu``, ``gpu``) or a JSON file; ``overrides`` replace fields.
+
+    A configuration may name another as its ``"base"``: it takes the base's fields (its protocol: budget,
+    evaluations, checkpoints) and replaces those it gives itself; ``"variants"`` are merged, the file's winning.
+    A screen then states only what it screens.
+    """
+    values = _config_values(spec, ())
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return ScoresConfig(**values)
+
+
+def _config_path(spec: str | Path) -> Path:
     path = Path(spec)
     if not path.is_file():
         path = CONFIG_DIR / f"scores-{spec}.json"
     if not path.is_file():
         names = sorted(p.stem.removeprefix("scores-") for p in CONFIG_DIR.glob("scores-*.json"))
         raise FileNotFoundError(f"No configuration {spec!r}: give a JSON file or one of {names}.")
+    return path
+
+
+def _config_values(spec: str | Path, seen: tuple[Path, ...]) -> dict[str, Any]:
+    """The fields of a configuration file, its ``"base"`` resolved (``seen``: the files that led here)."""
+    path = _config_path(spec).resolve()
+    if path in seen:
+        raise ValueError(f"Configuration {path.name} is its own base (through {[p.name for p in seen]}).")
     values = json.loads(path.read_text())
-    values.update({k: v for k, v in overrides.items() if v is not None})
-    return ScoresConfig(**values)
+    base = values.pop("base", None)
+    if base is None:
+        return dict(values)
+    # A relative base file is found beside the file that names it, a packaged name among the packaged ones.
+    beside = path.parent / str(base)
+    inherited = _config_values(beside if beside.is_file() else base, (*seen, path))
+    variants = {**inherited.get("variants", {}), **values.get("variants", {})}
+    return {**inherited, **values, **({"variants": variants} if variants else {})}
