@@ -344,6 +344,29 @@ def test_a_configuration_takes_its_base_protocol_and_replaces_what_it_states(tmp
         bs.load_config(tmp_path / "a.json")
 
 
+def test_the_paired_difference_by_hand():
+    from scipy import stats
+
+    from sb3_dcrl.benchmark.scores.report import paired_difference
+
+    runs = [
+        {"dataset": d, "seed": seed, "algo": algo, "final_score": score}
+        for d, seed, algo, score in [
+            ("a", 0, "dcrl_dfg", 10.0), ("a", 0, "prdc_ablation", 8.0),
+            ("a", 1, "dcrl_dfg", 11.0), ("a", 1, "prdc_ablation", 12.0),
+            ("b", 0, "dcrl_dfg", 50.0), ("b", 0, "prdc_ablation", 46.0),
+            ("b", 1, "dcrl_dfg", 40.0),  # no ablation run for this pair: left out
+        ]
+    ]  # fmt: skip
+    done = paired_difference(runs, "dcrl_dfg", "prdc_ablation")
+    differences = np.array([2.0, -1.0, 4.0])
+    sem = differences.std(ddof=1) / np.sqrt(3)
+    assert done["pairs"] == 3 and done["wins"] == 2
+    assert done["mean"] == pytest.approx(5.0 / 3) and done["sem"] == pytest.approx(sem)
+    assert done["high"] - done["mean"] == pytest.approx(stats.t.ppf(0.975, 2) * sem)
+    assert paired_difference(runs[:2], "dcrl_dfg", "prdc_ablation") is None  # one pair: no interval
+
+
 def test_variants_are_checked_and_labelled():
     with pytest.raises(ValueError, match="new name"):
         bs.ScoresConfig("x", ["d"], ["bc"], [0], 10, 5, 1, 1, variants={"bc": {"class": "DCRL_DFG"}})

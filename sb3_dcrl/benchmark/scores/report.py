@@ -265,6 +265,64 @@ def stale_defaults(results: Sequence[dict[str, Any]], config: ScoresConfig | Non
     return lines
 
 
+#: The method's claim that the report tests pair by pair: DCRL-DFG against its PRDC ablation, then BC.
+PAIRED_COMPARISONS: tuple[tuple[str, str], ...] = (("dcrl_dfg", "prdc_ablation"), ("dcrl_dfg", "bc"))
+
+
+def paired_difference(results: Sequence[dict[str, Any]], algo: str, other: str) -> dict[str, Any] | None:
+    """Score of ``algo`` minus ``other`` over the (dataset, seed) pairs both finished: the mean difference, its
+    standard error and a 95% Student-t interval (``None`` with fewer than 2 pairs).
+
+    Pairing by dataset and seed takes the datasets' different score levels out of the comparison; the interval
+    says whether the grid's seeds can tell the two apart at all.
+    """
+    from scipy import stats
+
+    scores = {(r["dataset"], r["seed"], r["algo"]): r["final_score"] for r in results}
+    keys = sorted({(d, s) for d, s, a in scores if a == algo and (d, s, other) in scores})
+    if len(keys) < 2:
+        return None
+    differences = np.array([scores[(d, s, algo)] - scores[(d, s, other)] for d, s in keys])
+    mean, sem = float(differences.mean()), float(differences.std(ddof=1) / np.sqrt(len(differences)))
+    half = float(stats.t.ppf(0.975, len(differences) - 1) * sem)
+    return {
+        "algo": algo,
+        "other": other,
+        "pairs": len(keys),
+        "mean": mean,
+        "sem": sem,
+        "low": mean - half,
+        "high": mean + half,
+        "wins": int((differences > 0).sum()),
+    }
+
+
+def paired_section(config: ScoresConfig, results: Sequence[dict[str, Any]]) -> list[str]:
+    """The report's lines for :data:`PAIRED_COMPARISONS` (none where a pair of algorithms is not in the grid)."""
+    lines = []
+    for algo, other in PAIRED_COMPARISONS:
+        done = paired_difference(results, algo, other) if {algo, other} <= set(config.algorithms) else None
+        if done is None:
+            continue
+        verdict = "above" if done["low"] > 0 else "below" if done["high"] < 0 else "not told apart (the interval holds 0)"
+        lines.append(
+            f"| {algorithm_label(algo, config)} − {algorithm_label(other, config)} | {done['pairs']} | "
+            f"{done['mean']:+.2f} ± {done['sem']:.2f} | [{done['low']:+.2f}, {done['high']:+.2f}] | "
+            f"{done['wins']} of {done['pairs']} | {verdict} |"
+        )
+    if not lines:
+        return []
+    return [
+        "Paired by (dataset, seed): the score difference over the pairs both finished, its mean ± standard error "
+        "and 95% Student-t interval, and in how many pairs the first is higher:",
+        "",
+        "| difference | pairs | mean ± s.e. | 95% interval | higher in | the first one is |",
+        "|---|---:|---:|---:|---:|---|",
+        *lines,
+        "",
+    ]
+
+
 def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plot_name: str = "curves.png") -> str:
     """The report: budget, table, where DCRL loses and the curves, all from ``results``."""
     rows = summarize(results, config)
@@ -300,6 +358,7 @@ def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plo
             "",
             *losses,
             "",
+            *paired_section(config, results),
             f"![learning curves]({plot_name})",
             "",
             "Training time of a run and its gradient steps per second (mean over its seeds; evaluations excluded, "
