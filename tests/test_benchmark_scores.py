@@ -85,6 +85,12 @@ def test_grid_runs_resumes_and_reports_from_stored_results(toycar_file, tmp_path
     # Three tables (score, best evaluation, OOD rate) of four in-package cells each.
     assert "| toycar-tiny |" in text and text.count("(n = 2)") == 12 and "PRDC ablation" in text
     assert "Out-of-distribution rate at the end of training" in text
+    # Each run records the machine it ran on; one machine: no warning under the time table.
+    assert all(r["machine"]["cores"] == os.cpu_count() and r["machine"]["cpu"] for r in results)
+    assert "more than one machine" not in text
+    from sb3_dcrl.benchmark.scores.report import machines_section
+
+    assert "not recorded" in " ".join(machines_section([*results, {**results[0], "machine": None}]))
     # `scores --support` measures the finished runs that lack it, and only those.
     (bs.run_dir(tmp_path, config, "toycar-tiny", "dcrl_dfg", 1) / "support.json").unlink()
     assert grid.measure_missing_support(config, tmp_path) == 1 and grid.measure_missing_support(config, tmp_path) == 0

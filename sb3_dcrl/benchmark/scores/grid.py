@@ -278,6 +278,20 @@ def class_of(algo: str, config: ScoresConfig) -> str | None:
     return algorithm_spec(algo, config)["class"] if is_in_package(algo, config) else None
 
 
+def machine_info() -> dict[str, Any]:
+    """What a run's time depends on beside the code: the CPU model, its core count and the load average (1 min),
+    recorded at a run's end, so that the report does not compare times of different machines or loads unawares."""
+    import platform
+
+    model = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        names = [line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines() if line.startswith("model name")]
+        model = names[0] if names else model
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return {"cpu": model, "cores": os.cpu_count(), "load_1min": round(load, 2)}
+
+
 def run_cell(config: ScoresConfig, cell: Cell, peer_python: str | None, bar: Any = None) -> str:
     """Train one cell to its end (resuming its checkpoint) and mark it finished.
 
@@ -307,6 +321,7 @@ def run_cell(config: ScoresConfig, cell: Cell, peer_python: str | None, bar: Any
                 "settings": settings,
                 "reference_scores": list(info.reference_scores),
                 "wall_seconds": time.perf_counter() - start,
+                "machine": machine_info(),
                 **summary,
             },
         )

@@ -53,6 +53,7 @@ def collect_results(out: str | Path, config: ScoresConfig) -> list[dict[str, Any
                 # End-of-training out-of-distribution rates (in-package runs; NaN where not measured).
                 "ood_rate": float(support.get("ood_rate", np.nan)),
                 "ood_rate_visited": float(support.get("ood_rate_visited", np.nan)),
+                "machine": result.get("machine"),
             }
         )
     return results
@@ -158,6 +159,19 @@ def where_dcrl_loses(rows: Sequence[dict[str, Any]]) -> list[str]:
                 + "."
             )
     return lines
+
+
+def machines_section(results: Sequence[dict[str, Any]]) -> list[str]:
+    """A warning under the time table when its runs come from more than one kind of machine (or none is recorded)."""
+    machines: dict[str, int] = {}
+    for r in results:
+        machine = r.get("machine")
+        name = f"{machine['cpu']} × {machine['cores']}" if machine else "not recorded (runs before the eighth period)"
+        machines[name] = machines.get(name, 0) + 1
+    if len(machines) < 2:
+        return []
+    listed = "; ".join(f"{name}: {count} runs" for name, count in sorted(machines.items()))
+    return [f"The times come from more than one machine ({listed}): compare them within one machine only.", ""]
 
 
 def ood_section(config: ScoresConfig, rows: Sequence[dict[str, Any]]) -> list[str]:
@@ -366,6 +380,7 @@ def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plo
             "",
             markdown_table(config, rows, column="time"),
             "",
+            *machines_section(results),
             *ood_section(config, rows),
             "Settings of each algorithm in this configuration:",
             "",
