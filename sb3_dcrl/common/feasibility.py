@@ -17,6 +17,36 @@ from __future__ import annotations
 import torch as th
 import torch.nn.functional as F
 
+#: noise scales of the lower-bound pairs, as fractions of the largest (0 keeps ``pi(s)`` and ``s`` themselves)
+LOWER_BOUND_LADDER = (0.0, 0.125, 0.25, 0.5, 1.0)
+
+
+def noise_ladder(n: int, scale: float, device: th.device) -> th.Tensor:
+    """The noise scale of each of ``n`` rows, cycling over ``scale * LOWER_BOUND_LADDER``, ``(n, 1)``."""
+    ladder = th.tensor(LOWER_BOUND_LADDER, device=device) * scale
+    return ladder[th.arange(n, device=device) % len(ladder)][:, None]
+
+
+def lower_bound_actions(policy_actions: th.Tensor, scale: float, uniform_share: float = 0.0) -> th.Tensor:
+    """``pi(s) + sigma_i * xi`` (clipped to the ``[-1, 1]`` box) with ``sigma_i`` on the ladder
+    (:func:`noise_ladder`), the last ``uniform_share`` of the rows uniform in the box instead."""
+    n, dim = policy_actions.shape
+    with th.no_grad():
+        sigma = noise_ladder(n, scale, policy_actions.device)
+        actions = (policy_actions + sigma * th.randn_like(policy_actions)).clamp_(-1.0, 1.0)
+        n_uniform = round(uniform_share * n)
+        if n_uniform:
+            actions[n - n_uniform :] = th.rand(n_uniform, dim, device=actions.device) * 2.0 - 1.0
+    return actions
+
+
+def lower_bound_states(observations: th.Tensor, std: th.Tensor, scale: float) -> th.Tensor:
+    """``s + sigma_i * std * xi``, ``sigma_i`` on the ladder of :func:`lower_bound_actions` (same rows), ``std`` the
+    state scale of the keys."""
+    sigma = noise_ladder(len(observations), scale, observations.device)
+    with th.no_grad():
+        return observations + sigma * std * th.randn_like(observations)
+
 
 def reachability_target(
     cost: th.Tensor,

@@ -24,15 +24,22 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
 from sb3_dcrl.common.actor_critic import DFFActorCritic, include_base_arguments
 from sb3_dcrl.common.distances import BatchDraw, TrainingBatch
-from sb3_dcrl.common.feasibility import actor_dff_term, dff_loss, distance_through_key, reachability_target
+from sb3_dcrl.common.feasibility import (
+    LOWER_BOUND_LADDER,
+    actor_dff_term,
+    dff_loss,
+    distance_through_key,
+    lower_bound_actions,
+    lower_bound_states,
+    reachability_target,
+)
 from sb3_dcrl.common.offline import DatasetSpec
 from sb3_dcrl.common.policies import DCRLPolicy
 from sb3_dcrl.dcrl_dfg.policies import MlpPolicy
 
 SelfDCRL_DFG = TypeVar("SelfDCRL_DFG", bound="DCRL_DFG")
 
-#: noise scales of the lower-bound actions, as fractions of ``dff_lower_bound_noise`` (0 keeps pi(s) itself)
-LOWER_BOUND_LADDER = (0.0, 0.125, 0.25, 0.5, 1.0)
+__all__ = ["DCRL_DFG", "LOWER_BOUND_LADDER"]
 
 
 @include_base_arguments
@@ -204,28 +211,14 @@ class DCRL_DFG(DFFActorCritic):
             draw = draw._replace(extra_floor=floor[None])
         return draw
 
-    def _ladder(self, n: int, scale: float, device: th.device) -> th.Tensor:
-        """The noise scale of each of ``n`` rows, cycling over ``scale * LOWER_BOUND_LADDER``, ``(n, 1)``."""
-        ladder = th.tensor(LOWER_BOUND_LADDER, device=device) * scale
-        return ladder[th.arange(n, device=device) % len(ladder)][:, None]
-
     def _lower_bound_actions(self, policy_actions: th.Tensor) -> th.Tensor:
         """``pi(s) + sigma_i * xi`` with ``sigma_i`` cycling over the noise ladder, the last rows uniform."""
-        n, dim = policy_actions.shape
-        with th.no_grad():
-            sigma = self._ladder(n, self.dff_lower_bound_noise, policy_actions.device)
-            actions = (policy_actions + sigma * th.randn_like(policy_actions)).clamp_(-1.0, 1.0)
-            n_uniform = round(self.dff_lower_bound_uniform * n)
-            if n_uniform:
-                actions[n - n_uniform :] = th.rand(n_uniform, dim, device=actions.device) * 2.0 - 1.0
-        return actions
+        return lower_bound_actions(policy_actions, self.dff_lower_bound_noise, self.dff_lower_bound_uniform)
 
     def _lower_bound_states(self, observations: th.Tensor) -> th.Tensor:
         """``s + sigma_i * std * xi``, ``sigma_i`` on the ladder of :meth:`_lower_bound_actions` (same rows)."""
         std = th.as_tensor(self.constraint.obs_std, dtype=observations.dtype, device=observations.device)
-        sigma = self._ladder(len(observations), self.dff_lower_bound_state_noise, observations.device)
-        with th.no_grad():
-            return observations + sigma * std * th.randn_like(observations)
+        return lower_bound_states(observations, std, self.dff_lower_bound_state_noise)
 
     def _train_step(self, batch_size: int) -> None:
         # Sample a batch with pi(s), the TD3 target actions and their exact distances to the data
