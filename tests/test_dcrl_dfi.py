@@ -112,6 +112,7 @@ def test_a_fitted_dynamics_model_is_reused(tmp_path, fitted_dfi, pendulum_data, 
         ({"rollout_horizon": 6}, "rollout_horizon"),
         ({"real_ratio": 1.5}, "real_ratio"),
         ({"real_ratio": -0.1}, "real_ratio"),
+        ({"dff_lower_bound_noise": -1.0}, "dff_lower_bound_noise"),
     ],
 )
 def test_bad_arguments_are_refused(pendulum_data, pendulum_env, kwargs, message) -> None:
@@ -139,3 +140,32 @@ def test_the_constraint_owns_both_tolerances_and_the_clip(fitted_dfi) -> None:
 def test_an_explicit_clip_must_exceed_epsilon2(pendulum_data, pendulum_env) -> None:
     with pytest.raises(ValueError, match="must exceed epsilon2"):
         DCRL_DFI("MlpPolicy", pendulum_env, dataset=pendulum_data, epsilon=0.1, epsilon2=0.5, d_max=0.3, **FAST)
+
+
+def test_the_lower_bound_pairs_follow_the_ladders_with_exact_costs(fitted_dfi) -> None:
+    """Both DFF pairs take their lower bound at sampled pairs around (s, pi(s)) by default, each with its exact
+    distance min(d, d_max) to the dataset keys (brute force here)."""
+    from sb3_dcrl.common.feasibility import LOWER_BOUND_LADDER
+
+    model = fitted_dfi
+    assert model.dff_lower_bound_noise == model.dff_lower_bound_state_noise == 1.0
+    batch = model.batch_distances.next_batch(40)
+    obs, actions, distances = model._lower_bound_pairs(batch)
+    rungs = len(LOWER_BOUND_LADDER)
+    # The ladder's first rung keeps the batch's own pair; the others move both the state and the action.
+    assert th.equal(obs[::rungs], batch.observations[::rungs]) and th.equal(actions[::rungs], batch.policy_actions[::rungs])
+    assert not th.isclose(obs[1::rungs], batch.observations[1::rungs]).all()
+    assert actions.abs().max() <= 1.0
+    constraint = model.constraint
+    keys = constraint._keys_scaled(obs.numpy(), actions.numpy())
+    data_keys = constraint.dataset_keys
+    brute = np.sqrt(((keys[:, None, :] - data_keys[None, :, :]) ** 2).sum(-1)).min(axis=1)
+    np.testing.assert_allclose(distances[:, 0].numpy(), np.minimum(brute, constraint.d_max), rtol=1e-5, atol=1e-5)
+    # Noise 0 on both is the first wording: the lower bound at (s, pi(s)), with the batch's own distances.
+    model.dff_lower_bound_noise = model.dff_lower_bound_state_noise = 0.0
+    try:
+        first = model._lower_bound_pairs(batch)
+        assert first[0] is batch.observations and first[1] is batch.policy_actions and first[2] is batch.policy_distances
+    finally:
+        model.dff_lower_bound_noise = model.dff_lower_bound_state_noise = 1.0
+    assert DCRL_DFI.legacy_defaults() == {"dff_lower_bound_noise": 0.0, "dff_lower_bound_state_noise": 0.0}

@@ -152,6 +152,26 @@ def test_parse_variant():
     with pytest.raises(ValueError, match="given twice"):
         dd.choose_variants(["prdc"], ["prdc:lambda_init=0"])
     assert list(dd.choose_variants([], ["a:alpha=1"])) == ["a"]
+    # DCRL_DFI's variants name their class, and take its arguments.
+    assert dd.parse_variant("dfi:algorithm=DCRL_DFI,lambda2=2") == ("dfi", {"algorithm": "DCRL_DFI", "lambda2": 2})
+    with pytest.raises(ValueError, match="DCRL_DFG has no argument 'lambda2'"):
+        dd.parse_variant("x:lambda2=2")
+    with pytest.raises(ValueError, match="algorithm must be one of"):
+        dd.parse_variant("x:algorithm=SAC")
+
+
+def test_a_dcrl_dfi_variant_is_diagnosed(pendulum_data, tmp_path):
+    fast = {
+        "algorithm": "DCRL_DFI",
+        "rollout_freq": 2,
+        "rollout_batch_size": 20,
+        "dynamics_kwargs": {"n_members": 2, "n_elites": 1, "hidden_sizes": [16], "termination": None},
+        "dynamics_fit_kwargs": {"max_epochs": 1},
+    }
+    done = dd.run(pendulum_data, "Pendulum-v1", {"dfi": fast}, seeds=[0], steps=4, every=4, n_states=30,
+                  out=tmp_path, progress_bar=False)  # fmt: skip
+    (run,) = done["runs"]
+    assert run["kwargs"]["algorithm"] == "DCRL_DFI" and 0.0 <= run["rows"][-1]["auroc_all"] <= 1.0
 
 
 # ---------------------------------------------------------------------------------------------- end to end

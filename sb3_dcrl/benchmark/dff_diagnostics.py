@@ -57,7 +57,12 @@ from sb3_dcrl.datasets import OfflineDataset, load_dataset
 BUILTIN_VARIANTS: dict[str, dict[str, Any]] = {
     "dcrl_dfg": {},
     "prdc": {"lambda_init": 0.0, "lambda_lr": 0.0, "nn_action_weight": 1.0},
+    "dcrl_dfi": {"algorithm": "DCRL_DFI"},
 }
+#: the built-ins trained when none are chosen: the method and its PRDC ablation
+DEFAULT_VARIANTS = ("dcrl_dfg", "prdc")
+#: the classes a variant's ``algorithm`` may name (DCRL_DFG when it names none); ``feasibility()`` is level 1
+ALGORITHMS = ("DCRL_DFG", "DCRL_DFI")
 #: the pair families of the evaluation set
 FAMILIES = ("dataset", "action_noise", "state_action_noise", "uniform")
 #: label of a pair: in distribution, out of distribution, or dropped (``epsilon < d <= 2 epsilon``)
@@ -133,13 +138,12 @@ def parse_value(text: str) -> Any:
 
 
 def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
-    """Parse ``name:key=value,key=value`` (or a built-in name) into ``(name, DCRL_DFG arguments)``.
+    """Parse ``name:key=value,key=value`` (or a built-in name) into ``(name, arguments)``.
 
-    The arguments are checked against :class:`~sb3_dcrl.DCRL_DFG`'s constructor; values are read by
-    :func:`parse_value`. A comma splits arguments only when a ``key=`` follows it, so lists may hold commas.
+    The key ``algorithm`` picks the class (:data:`ALGORITHMS`, default ``DCRL_DFG``); the other arguments are
+    checked against its constructor; values are read by :func:`parse_value`. A comma splits arguments only when
+    a ``key=`` follows it, so lists may hold commas.
     """
-    from sb3_dcrl import DCRL_DFG
-
     name, sep, rest = spec.partition(":")
     name = name.strip()
     if not re.fullmatch(r"[A-Za-z0-9_.+-]+", name):
@@ -151,17 +155,27 @@ def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
                 "give arguments as name:key=value,key=value."
             )
         return name, dict(BUILTIN_VARIANTS[name])
-    accepted = set(inspect.signature(DCRL_DFG.__init__).parameters) - _RESERVED
     kwargs: dict[str, Any] = {}
     for item in re.split(r",(?=\s*[A-Za-z_]\w*\s*=)", rest) if rest.strip() else []:
         key, eq, value = item.partition("=")
         key = key.strip()
         if not eq or not key:
             raise ValueError(f"variant {spec!r}: {item!r} is not key=value.")
-        if key not in accepted:
-            raise ValueError(f"variant {spec!r}: DCRL_DFG has no argument {key!r} a variant can set.")
-        kwargs[key] = parse_value(value.strip())
+        kwargs[key] = value.strip() if key == "algorithm" else parse_value(value.strip())
+    algorithm = kwargs.get("algorithm", "DCRL_DFG")
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"variant {spec!r}: algorithm must be one of {', '.join(ALGORITHMS)}, got {algorithm!r}.")
+    accepted = set(inspect.signature(_algorithm_class(algorithm)).parameters) - _RESERVED
+    for key in kwargs:
+        if key != "algorithm" and key not in accepted:
+            raise ValueError(f"variant {spec!r}: {algorithm} has no argument {key!r} a variant can set.")
     return name, kwargs
+
+
+def _algorithm_class(name: str) -> type:
+    from sb3_dcrl import DCRL_DFG, DCRL_DFI
+
+    return {"DCRL_DFG": DCRL_DFG, "DCRL_DFI": DCRL_DFI}[name]
 
 
 def choose_variants(builtins: Sequence[str], extra: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -444,7 +458,7 @@ def run(
 
     :param dataset: dataset name, path or :class:`OfflineDataset`
     :param env_id: its environment (default: the dataset's ``env_id`` metadata)
-    :param variants: name -> DCRL_DFG arguments (default :data:`BUILTIN_VARIANTS`)
+    :param variants: name -> arguments (``algorithm``: the class, :data:`ALGORITHMS`; default :data:`DEFAULT_VARIANTS`)
     :param seeds: training seeds
     :param steps: gradient steps of each run
     :param every: diagnostics interval
@@ -458,12 +472,10 @@ def run(
     :param resume: reuse the matching runs of an earlier JSON in ``out`` (``False``: overwrite it)
     :return: the results (as written to the JSON)
     """
-    from sb3_dcrl import DCRL_DFG
-
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}.")
     th.set_num_threads(threads)
-    variants = dict(BUILTIN_VARIANTS) if variants is None else variants
+    variants = {k: dict(BUILTIN_VARIANTS[k]) for k in DEFAULT_VARIANTS} if variants is None else variants
     data = load_dataset(dataset)
     name = data.metadata.get("name") or (dataset if isinstance(dataset, str) else "the given dataset")
     env_id = env_id or data.metadata.get("env_id")
@@ -508,7 +520,9 @@ def run(
                     results["runs"].append(done[(variant, seed)])
                     continue
                 bar.set_postfix_str(f"{variant} seed {seed}")
-                model = DCRL_DFG("MlpPolicy", env, dataset=data, seed=seed, **kwargs)
+                arguments = {k: v for k, v in kwargs.items() if k != "algorithm"}
+                cls = _algorithm_class(kwargs.get("algorithm", "DCRL_DFG"))
+                model = cls("MlpPolicy", env, dataset=data, seed=seed, **arguments)
                 callback = DiagnosticsCallback(every, constraint, evaluation, bar)
                 start = time.perf_counter()
                 model.learn(steps, callback=callback)
@@ -760,15 +774,17 @@ def cli(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--variants",
         nargs="*",
-        default=list(BUILTIN_VARIANTS),
-        help=f"built-in variants to train (default: {' '.join(BUILTIN_VARIANTS)}; none: only --variant ones)",
+        default=list(DEFAULT_VARIANTS),
+        help=f"built-in variants to train, of {' '.join(BUILTIN_VARIANTS)} (default: {' '.join(DEFAULT_VARIANTS)}; "
+        "none: only --variant ones)",
     )
     parser.add_argument(
         "--variant",
         action="append",
         default=[],
         metavar="NAME:KEY=VALUE,...",
-        help="an extra variant with DCRL_DFG arguments, e.g. dual:lambda_lr=0.01,lambda_max=10 (repeatable)",
+        help="an extra variant with DCRL_DFG arguments, e.g. dual:lambda_lr=0.01,lambda_max=10, or DCRL_DFI's with "
+        "algorithm=DCRL_DFI first (repeatable)",
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--steps", type=int, default=10_000, help="gradient steps of each run")

@@ -34,7 +34,7 @@ from sb3_dcrl.common.buffers import ModelRolloutBuffer
 from sb3_dcrl.common.constraint import DatasetConstraint
 from sb3_dcrl.common.distances import TrainingBatch, concat_batches
 from sb3_dcrl.common.dynamics import EnsembleDynamicsModel
-from sb3_dcrl.common.feasibility import dff_loss, reachability_target
+from sb3_dcrl.common.feasibility import dff_loss, lower_bound_actions, lower_bound_states, reachability_target
 from sb3_dcrl.common.offline import DatasetSpec
 from sb3_dcrl.common.policies import DCRLPolicy, dff_level
 from sb3_dcrl.common.rollouts import branch_rollouts, model_batch
@@ -82,11 +82,20 @@ class DCRL_DFI(DFFActorCritic):
         ``rollout_retain * rollout_batch_size * rollout_horizon``)
     :param real_ratio: fraction of real transitions in each batch, in ``[0, 1]``
     :param uncertainty_penalty: MOPO's coefficient: model rewards are ``r - c * max_m ||sigma_m||``
+    :param dff_lower_bound_noise: largest noise scale ``sigma`` of the actions where both DFF pairs' lower bound
+        ``F(k)(s, a) >= h_epsk(s, a)`` is enforced, as in DCRL_DFG: batch row ``i`` takes ``pi(s) + sigma_i * xi``
+        (clipped to the box), ``sigma_i`` cycling over ``sigma * (0, 1/8, 1/4, 1/2, 1)``, with its exact cost (0,
+        and no state noise: at ``pi(s)`` only, the method as first written)
+    :param dff_lower_bound_state_noise: largest noise scale of the lower-bound states, in units of the state scale
+        of the keys, on the same ladder (0: the batch's states)
     :param _init_setup_model: build the networks on creation
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
     dff_levels: ClassVar[int] = 2
+    # Class-level defaults: a model saved before these options existed loads and trains as it did.
+    dff_lower_bound_noise = 0.0
+    dff_lower_bound_state_noise = 0.0
 
     def __init__(
         self,
@@ -106,6 +115,8 @@ class DCRL_DFI(DFFActorCritic):
         rollout_retain: int = 5,
         real_ratio: float = 0.5,
         uncertainty_penalty: float = 0.0,
+        dff_lower_bound_noise: float = 1.0,
+        dff_lower_bound_state_noise: float = 1.0,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -126,6 +137,13 @@ class DCRL_DFI(DFFActorCritic):
                 raise ValueError(f"{name} must be >= 1, got {value}.")
         if lambda2 < 0 or uncertainty_penalty < 0 or rollout_noise < 0:
             raise ValueError("lambda2, uncertainty_penalty and rollout_noise must be >= 0.")
+        if dff_lower_bound_noise < 0 or dff_lower_bound_state_noise < 0:
+            raise ValueError(
+                "dff_lower_bound_noise and dff_lower_bound_state_noise must be >= 0, got "
+                f"{dff_lower_bound_noise} and {dff_lower_bound_state_noise}."
+            )
+        self.dff_lower_bound_noise = dff_lower_bound_noise
+        self.dff_lower_bound_state_noise = dff_lower_bound_state_noise
         self.epsilon2 = epsilon2
         self.epsilon2_scale = epsilon2_scale
         self.lambda2 = lambda2
@@ -265,6 +283,23 @@ class DCRL_DFI(DFFActorCritic):
         for key, value in stats.items():
             self._record(key, value)
 
+    def _lower_bound_pairs(self, batch: TrainingBatch) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """The pairs where both DFF pairs' lower bound is enforced, and their exact distances ``min(d, d_max)``:
+        the batch's ``(s, pi(s))``, or with the noise ladders ``(s + sigma'_i std xi', pi(s) + sigma_i xi)``,
+        searched here (real and model rows alike)."""
+        if self.dff_lower_bound_noise == 0.0 and self.dff_lower_bound_state_noise == 0.0:
+            return batch.observations, batch.policy_actions, batch.policy_distances
+        actions = lower_bound_actions(batch.policy_actions, self.dff_lower_bound_noise)
+        obs = batch.observations
+        if self.dff_lower_bound_state_noise > 0.0:
+            std = th.as_tensor(self.constraint.obs_std, dtype=obs.dtype, device=obs.device)
+            obs = lower_bound_states(obs, std, self.dff_lower_bound_state_noise)
+        constraint = self.constraint
+        keys = constraint._keys_scaled(obs.cpu().numpy(), actions.cpu().numpy())
+        far = np.full(len(keys), constraint.d_max, dtype=np.float32)
+        distances, _ = constraint.refine(keys, far, np.zeros(len(keys), dtype=np.int64))
+        return obs, actions, th.as_tensor(distances, device=obs.device)[:, None]
+
     def _train_step(self, batch_size: int) -> None:
         assert self.model_buffer is not None and self.batch_distances is not None
         if self._last_rollout_update < 0 or self._n_updates - self._last_rollout_update >= self.rollout_freq:
@@ -290,12 +325,16 @@ class DCRL_DFI(DFFActorCritic):
                 targets.append(reachability_target(*costs, dff_level(next_values.dff, level), batch.dones, self.dff_gamma))
                 policy_costs.append(cost(batch.policy_distances, eps))
 
+            # The lower bound F(k) >= h_epsk at pi(s), or at sampled pairs around (s, pi(s)) with their exact costs.
+            bound_obs, bound_actions, bound_distances = self._lower_bound_pairs(batch)
+            bound_costs = [cost(bound_distances, eps) for eps in self.constraint.epsilons]
+
         data_values = self.critic.values(batch.observations, batch.actions)
-        policy_f = self.critic.dff(batch.observations, batch.policy_actions)
+        bound_f = self.critic.dff(bound_obs, bound_actions)
         critic_loss = F.mse_loss(data_values.q, target_q.expand_as(data_values.q)) * self.critic.n_critics
         f_losses = [
-            dff_loss(dff_level(data_values.dff, level), targets[level - 1], dff_level(policy_f, level),
-                     policy_costs[level - 1], self.dff_lower_bound_coef)[0]
+            dff_loss(dff_level(data_values.dff, level), targets[level - 1], dff_level(bound_f, level),
+                     bound_costs[level - 1], self.dff_lower_bound_coef)[0]
             for level in (1, 2)
         ]  # fmt: skip
         self.critic.optimizer.zero_grad()
