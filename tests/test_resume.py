@@ -385,3 +385,14 @@ def test_a_finished_run_of_the_same_training_under_another_name_is_reused(toycar
     assert json.loads((kept / peers.RESULT_FILE).read_text())["settings"]["defaults"]["dff_hinge"] is (not hinge_now)
     assert peers.read_result(screened_folder)["settings"]["algo"] == "dfg_screened"
     assert not list(default_cell.folder.parent.glob(".*reused"))
+
+
+def test_a_dataset_whose_file_is_missing_is_skipped_and_said(toycar_file, tmp_path, capsys):
+    """A grid's "as time allows" datasets may not be built yet: their cells are skipped with the reason, the others run."""
+    missing = str(tmp_path / "not-built.hdf5")
+    config = config_for(toycar_file, ["bc"], datasets=[str(toycar_file), missing])
+    cells, _ = grid.plan_cells(config, tmp_path, None)
+    assert [c.info.label for c in cells] == ["toycar-resume"]
+    assert "skipping dataset not-built" in capsys.readouterr().out
+    with pytest.raises(FileNotFoundError, match="None of the datasets"):
+        grid.plan_cells(config_for(toycar_file, ["bc"], datasets=[missing]), tmp_path, None)

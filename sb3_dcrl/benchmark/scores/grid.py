@@ -225,8 +225,19 @@ class Cell:
 
 def plan_cells(config: ScoresConfig, out: str | Path, peer_python: str | None) -> tuple[list[Cell], int]:
     """The cells of ``config`` not finished yet in ``out``, seeds outermost (a grid stopped early still has
-    every cell with at least one seed), and the number of finished ones."""
-    infos = [dataset_info(config, spec) for spec in config.datasets]
+    every cell with at least one seed), and the number of finished ones.
+
+    A dataset whose file does not exist yet (a grid's "as time allows" datasets) is skipped, saying why and how to
+    make it; an unknown name is an error, and so is a grid none of whose files exist.
+    """
+    infos = []
+    for spec in config.datasets:
+        try:
+            infos.append(dataset_info(config, spec))
+        except FileNotFoundError as error:
+            print(f"[scores] skipping dataset {dataset_label(spec)}: {' '.join(str(error).split())}")
+    if not infos:
+        raise FileNotFoundError(f"None of the datasets of configuration {config.name!r} exists: {config.datasets}.")
     reasons = {info.label: peer_skip_reason(info, peer_python) for info in infos}
     wants_peers = any(not is_in_package(a, config) for a in config.algorithms)
     if wants_peers and peer_python is not None and any(r is None for r in reasons.values()):
