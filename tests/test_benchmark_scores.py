@@ -351,9 +351,7 @@ def test_a_configuration_takes_its_base_protocol_and_replaces_what_it_states(tmp
 
 
 def test_the_paired_difference_by_hand():
-    from scipy import stats
-
-    from sb3_dcrl.benchmark.scores.report import paired_difference
+    from sb3_dcrl.benchmark.scores.report import paired_difference, student_t_975
 
     runs = [
         {"dataset": d, "seed": seed, "algo": algo, "final_score": score}
@@ -369,7 +367,9 @@ def test_the_paired_difference_by_hand():
     sem = differences.std(ddof=1) / np.sqrt(3)
     assert done["pairs"] == 3 and done["wins"] == 2
     assert done["mean"] == pytest.approx(5.0 / 3) and done["sem"] == pytest.approx(sem)
-    assert done["high"] - done["mean"] == pytest.approx(stats.t.ppf(0.975, 2) * sem)
+    assert done["high"] - done["mean"] == pytest.approx(4.302653 * sem)  # t(0.975, 2 degrees of freedom)
+    # The quantile beyond the table (scipy.stats.t.ppf(0.975, df) gives 2.039513, 2.008559 and 1.983972).
+    assert [student_t_975(df) for df in (31, 50, 100)] == pytest.approx([2.039513, 2.008559, 1.983972], abs=1e-5)
     assert paired_difference(runs[:2], "dcrl_dfg", "prdc_ablation") is None  # one pair: no interval
 
 

@@ -283,6 +283,26 @@ def stale_defaults(results: Sequence[dict[str, Any]], config: ScoresConfig | Non
 PAIRED_COMPARISONS: tuple[tuple[str, str], ...] = (("dcrl_dfg", "prdc_ablation"), ("dcrl_dfg", "bc"))
 
 
+#: Student-t 97.5% quantiles for 1 to 30 degrees of freedom (scipy.stats.t.ppf(0.975, df), to 6 digits)
+_T_975 = (
+    12.706205, 4.302653, 3.182446, 2.776445, 2.570582, 2.446912, 2.364624, 2.306004, 2.262157, 2.228139,
+    2.200985, 2.178813, 2.160369, 2.144787, 2.13145, 2.119905, 2.109816, 2.100922, 2.093024, 2.085963,
+    2.079614, 2.073873, 2.068658, 2.063899, 2.059539, 2.055529, 2.051831, 2.048407, 2.04523, 2.042272,
+)  # fmt: skip
+
+
+def student_t_975(df: int) -> float:
+    """The 97.5% quantile of Student's t with ``df`` degrees of freedom: tabulated to 30, then the Cornish-Fisher
+    expansion around the normal's 1.96 (error below 1e-5 there), so that the report needs no scipy."""
+    if df < 1:
+        raise ValueError(f"df must be >= 1, got {df}.")
+    if df <= len(_T_975):
+        return _T_975[df - 1]
+    z = 1.959963984540054
+    terms = ((z**3 + z) / 4, (5 * z**5 + 16 * z**3 + 3 * z) / 96, (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384)
+    return z + sum(term / df ** (k + 1) for k, term in enumerate(terms))
+
+
 def paired_difference(results: Sequence[dict[str, Any]], algo: str, other: str) -> dict[str, Any] | None:
     """Score of ``algo`` minus ``other`` over the (dataset, seed) pairs both finished: the mean difference, its
     standard error and a 95% Student-t interval (``None`` with fewer than 2 pairs).
@@ -290,15 +310,13 @@ def paired_difference(results: Sequence[dict[str, Any]], algo: str, other: str) 
     Pairing by dataset and seed takes the datasets' different score levels out of the comparison; the interval
     says whether the grid's seeds can tell the two apart at all.
     """
-    from scipy import stats
-
     scores = {(r["dataset"], r["seed"], r["algo"]): r["final_score"] for r in results}
     keys = sorted({(d, s) for d, s, a in scores if a == algo and (d, s, other) in scores})
     if len(keys) < 2:
         return None
     differences = np.array([scores[(d, s, algo)] - scores[(d, s, other)] for d, s in keys])
     mean, sem = float(differences.mean()), float(differences.std(ddof=1) / np.sqrt(len(differences)))
-    half = float(stats.t.ppf(0.975, len(differences) - 1) * sem)
+    half = float(student_t_975(len(differences) - 1) * sem)
     return {
         "algo": algo,
         "other": other,
