@@ -4,10 +4,11 @@ TD3-style actor-critic trained offline, plus twin Dataset Feasibility Functions 
 trained on the exact nearest-neighbour cost ``h`` of ``(beta * s, a)`` to the dataset. The actor
 minimises
 
-    L_pi = -(alpha / mean|Q1|) * Q1(s, pi(s)) + lambda * mean(max_j F_j(s, pi(s)))
+    L_pi = -(alpha / mean|Q1|) * Q1(s, pi(s)) + lambda * mean(relu(max_j F_j(s, pi(s))))
            + nn_action_weight * mean(||pi(s) - a_nn||^2),
 
-with ``lambda`` fixed or adapted by dual ascent, ``lambda <- max(0, lambda + eta * mean(max_j F_j))``.
+the DFF term hinged (``dff_hinge=True``: only violations of ``F <= 0`` count; ``False`` drops the relu), with
+``lambda`` fixed or adapted by dual ascent, ``lambda <- max(0, lambda + eta * mean(max_j F_j))``.
 The last term is PRDC's (Ran et al., 2023, "Policy Regularization with Dataset Constraint for Offline
 Reinforcement Learning", eq. 6), on by default (``nn_action_weight = 1``): ``lambda = 0`` leaves PRDC alone,
 the ablation, which differs from the default by the DFF term only (why: docs/dcrl_dfg.md).
