@@ -13,11 +13,9 @@ from __future__ import annotations
 
 import inspect
 import io
-import json
 import pathlib
 import sys
 import time
-import zipfile
 from collections import defaultdict
 from typing import Any, TypeVar
 
@@ -384,11 +382,11 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         :param kwargs: attributes to set on the loaded model, as in SB3; ``dataset=`` takes what the constructor
             takes (an ``OfflineDataset``, a path or a registered name) and attaches it (:meth:`set_dataset`)
         """
-        dataset = kwargs.pop("dataset", None)
-        saved = _saved_attribute_names(path)
-        if safe:
-            from sb3_dcrl.common.save_util import safe_custom_objects
+        from sb3_dcrl.common.save_util import safe_custom_objects, saved_attribute_names
 
+        dataset = kwargs.pop("dataset", None)
+        saved = saved_attribute_names(path)
+        if safe:
             custom_objects = safe_custom_objects(cls, path, env=env, custom_objects=custom_objects)  # type: ignore[arg-type]
         model = super().load(
             path,
@@ -413,36 +411,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     def legacy_defaults(cls) -> dict[str, Any]:
         """The constructor options whose class attribute keeps, for models saved before the option existed, the
         behaviour they had (:meth:`load` sets it on such a model), by name."""
-        names: set[str] = set()
-        for klass in cls.__mro__:
-            if klass.__module__.startswith("sb3_dcrl."):
-                names |= set(inspect.signature(klass).parameters)
-        return {
-            name: vars(klass)[name]
-            for name in sorted(names)
-            for klass in reversed(cls.__mro__)
-            if klass.__module__.startswith("sb3_dcrl.") and name in vars(klass) and not callable(vars(klass)[name])
-        }
-
-
-def _saved_attribute_names(path: str | pathlib.Path | io.BufferedIOBase) -> set[str] | None:
-    """The names of the attributes an SB3 zip saves (the keys of its ``data`` entry), read without unpickling;
-    ``None`` when they cannot be read (SB3's load then says what is wrong). A stream is left where it was; a path
-    without its ``.zip`` is found as SB3 finds it."""
-    if isinstance(path, io.BufferedIOBase):
-        start = path.tell()
-        try:
-            with zipfile.ZipFile(path) as archive:
-                return set(json.loads(archive.read("data")))
-        except (KeyError, OSError, ValueError, zipfile.BadZipFile):
-            return None
-        finally:
-            path.seek(start)
-    for candidate in (pathlib.Path(path), pathlib.Path(f"{path}.zip")):
-        if candidate.is_file():
-            try:
-                with zipfile.ZipFile(candidate) as archive:
-                    return set(json.loads(archive.read("data")))
-            except (KeyError, OSError, ValueError, zipfile.BadZipFile):
-                return None
-    return None
+        own = [klass for klass in reversed(cls.__mro__) if klass.__module__.startswith("sb3_dcrl.")]
+        options = {name for klass in own for name in inspect.signature(klass).parameters}
+        values: dict[str, Any] = {}
+        for klass in own:  # base first: a subclass's value wins
+            values.update((k, v) for k, v in vars(klass).items() if k in options and not callable(v))
+        return dict(sorted(values.items()))
