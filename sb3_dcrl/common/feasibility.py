@@ -14,6 +14,8 @@ A time-out is not a termination: it bootstraps.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch as th
 import torch.nn.functional as F
 
@@ -40,9 +42,10 @@ def lower_bound_actions(policy_actions: th.Tensor, scale: float, uniform_share: 
     return actions
 
 
-def lower_bound_states(observations: th.Tensor, std: th.Tensor, scale: float) -> th.Tensor:
+def lower_bound_states(observations: th.Tensor, std: Any, scale: float) -> th.Tensor:
     """``s + sigma_i * std * xi``, ``sigma_i`` on the ladder of :func:`lower_bound_actions` (same rows), ``std`` the
-    state scale of the keys."""
+    state scale of the keys (an array, e.g. the constraint's ``obs_std``)."""
+    std = th.as_tensor(std, dtype=observations.dtype, device=observations.device)
     sigma = noise_ladder(len(observations), scale, observations.device)
     with th.no_grad():
         return observations + sigma * std * th.randn_like(observations)

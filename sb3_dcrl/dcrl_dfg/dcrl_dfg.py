@@ -218,8 +218,7 @@ class DCRL_DFG(DFFActorCritic):
 
     def _lower_bound_states(self, observations: th.Tensor) -> th.Tensor:
         """``s + sigma_i * std * xi``, ``sigma_i`` on the ladder of :meth:`_lower_bound_actions` (same rows)."""
-        std = th.as_tensor(self.constraint.obs_std, dtype=observations.dtype, device=observations.device)
-        return lower_bound_states(observations, std, self.dff_lower_bound_state_noise)
+        return lower_bound_states(observations, self.constraint.obs_std, self.dff_lower_bound_state_noise)
 
     def _train_step(self, batch_size: int) -> None:
         # Sample a batch with pi(s), the TD3 target actions and their exact distances to the data

@@ -286,19 +286,16 @@ class DCRL_DFI(DFFActorCritic):
     def _lower_bound_pairs(self, batch: TrainingBatch) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """The pairs where both DFF pairs' lower bound is enforced, and their exact distances ``min(d, d_max)``:
         the batch's ``(s, pi(s))``, or with the noise ladders ``(s + sigma'_i std xi', pi(s) + sigma_i xi)``,
-        searched here (real and model rows alike)."""
+        searched in the step (real and model rows alike; counted as the loop's wait)."""
         if self.dff_lower_bound_noise == 0.0 and self.dff_lower_bound_state_noise == 0.0:
             return batch.observations, batch.policy_actions, batch.policy_distances
+        assert self.batch_distances is not None
         actions = lower_bound_actions(batch.policy_actions, self.dff_lower_bound_noise)
         obs = batch.observations
         if self.dff_lower_bound_state_noise > 0.0:
-            std = th.as_tensor(self.constraint.obs_std, dtype=obs.dtype, device=obs.device)
-            obs = lower_bound_states(obs, std, self.dff_lower_bound_state_noise)
-        constraint = self.constraint
-        keys = constraint._keys_scaled(obs.cpu().numpy(), actions.cpu().numpy())
-        far = np.full(len(keys), constraint.d_max, dtype=np.float32)
-        distances, _ = constraint.refine(keys, far, np.zeros(len(keys), dtype=np.int64))
-        return obs, actions, th.as_tensor(distances, device=obs.device)[:, None]
+            obs = lower_bound_states(obs, self.constraint.obs_std, self.dff_lower_bound_state_noise)
+        far = th.full((len(obs), 1), self.constraint.d_max, dtype=th.float32, device=obs.device)
+        return obs, actions, self.batch_distances.search_now(obs, actions, far)
 
     def _train_step(self, batch_size: int) -> None:
         assert self.model_buffer is not None and self.batch_distances is not None

@@ -155,7 +155,7 @@ def _config_values(spec: str | Path, seen: tuple[Path, ...]) -> dict[str, Any]:
     values = json.loads(path.read_text())
     base = values.pop("base", None)
     if base is None:
-        return dict(values)
+        return values
     # A relative base file is found beside the file that names it, a packaged name among the packaged ones.
     beside = path.parent / str(base)
     inherited = _config_values(beside if beside.is_file() else base, (*seen, path))

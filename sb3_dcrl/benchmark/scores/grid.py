@@ -423,9 +423,10 @@ def run_scores(
     todo, finished = plan_cells(config, out, peer_python)
     planned = len(todo)
     todo = reuse_twins(config, todo)
-    if len(todo) < planned:
+    copied = planned - len(todo)
+    if copied:
         sync()
-    twins = f", {planned - len(todo)} copied from the same training under another name" if len(todo) < planned else ""
+    twins = f", {copied} copied from the same training under another name" if copied else ""
     print(f"[scores] {config.name}: {len(todo)} runs to do, {finished} already finished (reused){twins} in {out}")
     failures = [] if failures is None else failures
     if launcher == "ray":
