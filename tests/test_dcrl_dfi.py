@@ -8,6 +8,7 @@ import torch as th
 
 from sb3_dcrl import DCRL_DFI
 from sb3_dcrl.common.dynamics import EnsembleDynamicsModel
+from sb3_dcrl.common.rollouts import model_batch
 from sb3_dcrl.dcrl_dfi.dcrl_dfi import IN_DISTRIBUTION, OOD, SLIGHTLY_OOD, classify_regions
 
 FAST = {
@@ -161,11 +162,61 @@ def test_the_lower_bound_pairs_follow_the_ladders_with_exact_costs(fitted_dfi) -
     data_keys = constraint.dataset_keys
     brute = np.sqrt(((keys[:, None, :] - data_keys[None, :, :]) ** 2).sum(-1)).min(axis=1)
     np.testing.assert_allclose(distances[:, 0].numpy(), np.minimum(brute, constraint.d_max), rtol=1e-5, atol=1e-5)
+    # Model rows carry their own sampled pairs, bounded by the candidates of their branch's dataset state.
+    model_rows = model_batch(model.model_buffer, constraint, 40, model._step_actions, model._sample_lower_bound_pairs)
+    m_obs, m_actions, m_distances = model._lower_bound_pairs(model_rows)
+    assert th.equal(m_obs[::rungs], model_rows.observations[::rungs])
+    keys = constraint._keys_scaled(m_obs.numpy(), m_actions.numpy())
+    brute = np.sqrt(((keys[:, None, :] - data_keys[None, :, :]) ** 2).sum(-1)).min(axis=1)
+    np.testing.assert_allclose(m_distances[:, 0].numpy(), np.minimum(brute, constraint.d_max), rtol=1e-5, atol=1e-5)
     # Noise 0 on both is the first wording: the lower bound at (s, pi(s)), with the batch's own distances.
     model.dff_lower_bound_noise = model.dff_lower_bound_state_noise = 0.0
     try:
+        model.batch_distances.close()  # drop the batch drawn ahead with the sampled pairs
+        batch = model.batch_distances.next_batch(40)
+        assert batch.extra_actions is None
         first = model._lower_bound_pairs(batch)
         assert first[0] is batch.observations and first[1] is batch.policy_actions and first[2] is batch.policy_distances
     finally:
         model.dff_lower_bound_noise = model.dff_lower_bound_state_noise = 1.0
-    assert DCRL_DFI.legacy_defaults() == {"dff_lower_bound_noise": 0.0, "dff_lower_bound_state_noise": 0.0}
+    assert DCRL_DFI.legacy_defaults() == {
+        "dff_lower_bound_noise": 0.0,
+        "dff_lower_bound_state_noise": 0.0,
+        "skip_dominated_lower_bound_queries": True,  # the same training either way
+    }
+
+
+@pytest.mark.parametrize("prefetch", [False, True])
+def test_leaving_out_dominated_lower_bound_searches_trains_the_same_dfi(pendulum_data, pendulum_env, prefetch) -> None:
+    """Lower-bound pairs whose DFF members dominate their cost bound at both levels are not searched (real rows in
+    the draw, model rows in model_batch), and are searched late where the step's own DFF no longer dominates: the
+    loss terms are zero either way, so the networks are bit-identical. A draw that claims every real pair dominated
+    (floor +inf) sends all of them to the late search: still the same."""
+    kwargs = {**FAST, "seed": 0, "prefetch": prefetch, "dff_lower_bound_coef": 1.0}
+    models = {}
+    for variant in ("searched", "skipped", "all late"):
+        model = DCRL_DFI(
+            "MlpPolicy",
+            pendulum_env,
+            dataset=pendulum_data,
+            skip_dominated_lower_bound_queries=variant != "searched",
+            **kwargs,
+        )
+        if variant == "all late":
+            draw = model.batch_distances.draw
+
+            def optimistic(batch_size, with_target_values, draw=draw):
+                drawn = draw(batch_size, with_target_values)
+                return drawn._replace(extra_floor=th.full_like(drawn.extra_floor, float("inf")))
+
+            model.batch_distances.draw = optimistic
+        model.learn(120)
+        models[variant] = model
+    natural, late = models["skipped"].nn_timing, models["all late"].nn_timing
+    assert natural["extra_skipped"] > 0 and models["searched"].nn_timing["extra_skipped"] == 0
+    assert late["extra_searched_late"] > natural["extra_searched_late"]
+    reference = models["searched"]
+    for variant in ("skipped", "all late"):
+        model = models[variant]
+        for (name, a), b in zip(reference.policy.state_dict().items(), model.policy.state_dict().values(), strict=True):
+            assert th.equal(a, b), (variant, name)

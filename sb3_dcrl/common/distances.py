@@ -130,6 +130,14 @@ def concat_batches(batches: Sequence[TrainingBatch]) -> TrainingBatch:
     return TrainingBatch(*fields)
 
 
+def dominated_queries(constraint: DatasetConstraint, query: CandidateQuery, floor: th.Tensor) -> np.ndarray:
+    """Which uncertified queries need no search: those whose DFF ``floor`` (the smallest member at the pair) is
+    already at least the largest cost the pair can have, ``h(min(U, d_max))``. Their lower-bound loss term
+    ``relu(h - F_j)^2`` is zero whatever the exact distance (a step checks again with its own DFF values)."""
+    top = constraint.cost_from_distance(th.as_tensor(np.minimum(query.bound, constraint.d_max)))
+    return (floor.cpu() >= top).numpy() & ~query.certified
+
+
 class _Pending(NamedTuple):
     draw: BatchDraw
     distances: Future | _Distances
@@ -264,10 +272,7 @@ class BatchDistances:
             )
             self.timing["extra_queries"] += len(extra_query.bound)
             if draw.extra_floor is not None:
-                # Dominated: every DFF member already at least the largest cost the pair can have, h(U); its
-                # lower-bound loss term is zero whatever the exact distance (the step checks with its own DFF).
-                top = constraint.cost_from_distance(th.as_tensor(np.minimum(extra_query.bound, constraint.d_max)))
-                extra_skip = (draw.extra_floor.flatten().cpu() >= top).numpy() & ~extra_query.certified
+                extra_skip = dominated_queries(constraint, extra_query, draw.extra_floor.flatten())
                 self.timing["extra_skipped"] += int(extra_skip.sum())
                 extra_skipped = th.as_tensor(extra_skip, device=self.device).reshape(k, -1, 1)
         outside_query = (samples.next_observations[outside].cpu().numpy(), actions.dff_next[outside].cpu().numpy())

@@ -32,7 +32,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from sb3_dcrl.common.actor_critic import DFFActorCritic, include_base_arguments
 from sb3_dcrl.common.buffers import ModelRolloutBuffer
 from sb3_dcrl.common.constraint import DatasetConstraint
-from sb3_dcrl.common.distances import TrainingBatch, concat_batches
+from sb3_dcrl.common.distances import BatchDraw, TrainingBatch, concat_batches
 from sb3_dcrl.common.dynamics import EnsembleDynamicsModel
 from sb3_dcrl.common.feasibility import dff_loss, lower_bound_actions, lower_bound_states, reachability_target
 from sb3_dcrl.common.offline import DatasetSpec
@@ -88,6 +88,10 @@ class DCRL_DFI(DFFActorCritic):
         and no state noise: at ``pi(s)`` only, the method as first written)
     :param dff_lower_bound_state_noise: largest noise scale of the lower-bound states, in units of the state scale
         of the keys, on the same ladder (0: the batch's states)
+    :param skip_dominated_lower_bound_queries: leave out of the search the lower-bound pairs whose DFF members of
+        both levels already dominate their cost bound ``h_epsk(U)`` (their loss term is zero at any distance), and
+        search late those the step's own DFF no longer dominates: the same training, less search (value costs
+        only; as in DCRL_DFG)
     :param _init_setup_model: build the networks on creation
     """
 
@@ -96,6 +100,7 @@ class DCRL_DFI(DFFActorCritic):
     # Class-level defaults: a model saved before these options existed loads and trains as it did.
     dff_lower_bound_noise = 0.0
     dff_lower_bound_state_noise = 0.0
+    skip_dominated_lower_bound_queries = True  # the same training either way
 
     def __init__(
         self,
@@ -117,6 +122,7 @@ class DCRL_DFI(DFFActorCritic):
         uncertainty_penalty: float = 0.0,
         dff_lower_bound_noise: float = 1.0,
         dff_lower_bound_state_noise: float = 1.0,
+        skip_dominated_lower_bound_queries: bool = True,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -144,6 +150,7 @@ class DCRL_DFI(DFFActorCritic):
             )
         self.dff_lower_bound_noise = dff_lower_bound_noise
         self.dff_lower_bound_state_noise = dff_lower_bound_state_noise
+        self.skip_dominated_lower_bound_queries = skip_dominated_lower_bound_queries
         self.epsilon2 = epsilon2
         self.epsilon2_scale = epsilon2_scale
         self.lambda2 = lambda2
@@ -283,19 +290,56 @@ class DCRL_DFI(DFFActorCritic):
         for key, value in stats.items():
             self._record(key, value)
 
+    @property
+    def _samples_lower_bound(self) -> bool:
+        """Whether the lower bound is enforced at sampled pairs rather than at ``(s, pi(s))`` (the first wording)."""
+        return self.dff_lower_bound_noise > 0.0 or self.dff_lower_bound_state_noise > 0.0
+
+    def _sample_lower_bound_pairs(
+        self, obs: th.Tensor, policy_actions: th.Tensor
+    ) -> tuple[th.Tensor | None, th.Tensor, th.Tensor | None]:
+        """``(s + sigma'_i std xi', pi(s) + sigma_i xi)`` on the noise ladders (states ``None``: the batch's own),
+        and the DFF floor of the dominated-pair shortcut (``None`` without it)."""
+        actions = lower_bound_actions(policy_actions, self.dff_lower_bound_noise)
+        states = None
+        if self.dff_lower_bound_state_noise > 0.0:
+            states = lower_bound_states(obs, self.constraint.obs_std, self.dff_lower_bound_state_noise)
+        return states, actions, self._lower_bound_floor(obs if states is None else states, actions)
+
+    def _lower_bound_floor(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor | None:
+        """``min_k min_j (F(k)_j + epsk - eps1)`` at the pairs: a pair whose cost bound ``h_eps1(U)`` it reaches is
+        dominated at both levels, since ``h_epsk = h_eps1 + eps1 - epsk`` for value costs (``None``: no shortcut)."""
+        if not (self.skip_dominated_lower_bound_queries and self.dff_lower_bound_coef > 0.0):
+            return None
+        if self.constraint.cost_kind != "value":
+            return None
+        eps1 = self.constraint.epsilons[0]
+        with th.no_grad():
+            f = self.critic.dff(obs, actions)
+            levels = enumerate(self.constraint.epsilons, start=1)
+            return th.stack([dff_level(f, level).min(dim=1).values + (eps - eps1) for level, eps in levels]).min(dim=0).values
+
+    def _draw(self, batch_size: int, with_target_values: bool) -> BatchDraw:
+        """The base's batch of real transitions, plus its sampled lower-bound pairs, searched with the batch's
+        queries (in the worker when prefetching) from the candidates of their dataset states."""
+        draw = super()._draw(batch_size, with_target_values)
+        if not self._samples_lower_bound:
+            return draw
+        obs, actions, floor = self._sample_lower_bound_pairs(draw.samples.observations, draw.actions.policy)
+        return draw._replace(
+            extra_actions=actions[None],
+            extra_observations=None if obs is None else obs[None],
+            extra_floor=None if floor is None else floor[None],
+        )
+
     def _lower_bound_pairs(self, batch: TrainingBatch) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """The pairs where both DFF pairs' lower bound is enforced, and their exact distances ``min(d, d_max)``:
-        the batch's ``(s, pi(s))``, or with the noise ladders ``(s + sigma'_i std xi', pi(s) + sigma_i xi)``,
-        searched in the step (real and model rows alike; counted as the loop's wait)."""
-        if self.dff_lower_bound_noise == 0.0 and self.dff_lower_bound_state_noise == 0.0:
+        the batch's ``(s, pi(s))``, or with the noise ladders the sampled pairs that real and model rows carry
+        (:meth:`_draw`, :func:`~sb3_dcrl.common.rollouts.model_batch`)."""
+        if batch.extra_actions is None or batch.extra_distances is None:
             return batch.observations, batch.policy_actions, batch.policy_distances
-        assert self.batch_distances is not None
-        actions = lower_bound_actions(batch.policy_actions, self.dff_lower_bound_noise)
-        obs = batch.observations
-        if self.dff_lower_bound_state_noise > 0.0:
-            obs = lower_bound_states(obs, self.constraint.obs_std, self.dff_lower_bound_state_noise)
-        far = th.full((len(obs), 1), self.constraint.d_max, dtype=th.float32, device=obs.device)
-        return obs, actions, self.batch_distances.search_now(obs, actions, far)
+        obs = batch.observations if batch.extra_observations is None else batch.extra_observations[0]
+        return obs, batch.extra_actions[0], batch.extra_distances[0]
 
     def _train_step(self, batch_size: int) -> None:
         assert self.model_buffer is not None and self.batch_distances is not None
@@ -308,7 +352,8 @@ class DCRL_DFI(DFFActorCritic):
         if batch_size - n_model > 0:
             parts.append(self.batch_distances.next_batch(batch_size - n_model))
         if n_model > 0:
-            parts.append(model_batch(self.model_buffer, self.constraint, n_model, self._step_actions))
+            lower_bound = self._sample_lower_bound_pairs if self._samples_lower_bound else None
+            parts.append(model_batch(self.model_buffer, self.constraint, n_model, self._step_actions, lower_bound))
         batch = concat_batches(parts)
         cost = self.constraint.cost_from_distance
 
@@ -324,10 +369,13 @@ class DCRL_DFI(DFFActorCritic):
 
             # The lower bound F(k) >= h_epsk at pi(s), or at sampled pairs around (s, pi(s)) with their exact costs.
             bound_obs, bound_actions, bound_distances = self._lower_bound_pairs(batch)
-            bound_costs = [cost(bound_distances, eps) for eps in self.constraint.epsilons]
 
         data_values = self.critic.values(batch.observations, batch.actions)
         bound_f = self.critic.dff(bound_obs, bound_actions)
+        if batch.extra_skipped is not None:
+            skipped = batch.extra_skipped[0]
+            bound_distances = self._search_undominated(skipped, bound_obs, bound_actions, bound_f, bound_distances)
+        bound_costs = [cost(bound_distances, eps) for eps in self.constraint.epsilons]
         critic_loss = F.mse_loss(data_values.q, target_q.expand_as(data_values.q)) * self.critic.n_critics
         f_losses = [
             dff_loss(dff_level(data_values.dff, level), targets[level - 1], dff_level(bound_f, level),
@@ -349,6 +397,26 @@ class DCRL_DFI(DFFActorCritic):
         if self._n_updates % self.policy_delay == 0:
             self._actor_step(batch.observations)
             self._update_targets()
+        self.batch_distances.end_step(self._record)
+
+    def _search_undominated(
+        self, skipped: th.Tensor, obs: th.Tensor, actions: th.Tensor, bound_f: th.Tensor, distances: th.Tensor
+    ) -> th.Tensor:
+        """The lower-bound distances with the exact one of every skipped pair that the step's DFF values do not
+        dominate at some level (some ``F(k)_j < h_epsk(U)``), searched now; the pairs still dominated keep
+        ``min(U, d_max)``, where both levels' loss terms are zero as at the exact distance."""
+        assert self.batch_distances is not None
+        cost = self.constraint.cost_from_distance
+        with th.no_grad():
+            undominated = th.zeros(len(distances), dtype=th.bool, device=distances.device)
+            for level, eps in enumerate(self.constraint.epsilons, start=1):
+                undominated |= dff_level(bound_f, level).min(dim=1).values < cost(distances, eps)[:, 0]
+            late = skipped[:, 0] & undominated
+        if not bool(late.any()):
+            return distances
+        distances = distances.clone()
+        distances[late] = self.batch_distances.search_now(obs[late], actions[late], distances[late])
+        return distances
 
     def _actor_step(self, obs: th.Tensor) -> None:
         """Region-wise actor loss on the mixed (real + model) batch states."""
