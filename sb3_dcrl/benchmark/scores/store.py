@@ -185,10 +185,9 @@ def stage_twin(folder: Path, twin: Path) -> Path:
 
 def is_legacy_default(class_name: str, name: str, value: Any) -> bool:
     """Whether ``value`` of the argument ``name`` is what the class keeps for models saved before the argument
-    existed (:meth:`~sb3_dcrl.common.offline.OfflineAlgorithm.legacy_defaults`, the rule :meth:`load` applies):
-    a run started then trained as this value trains."""
-    legacy = in_package_classes()[class_name].legacy_defaults()
-    return name in legacy and legacy[name] == value
+    existed (its class attribute of that name): a run started then trained as this value trains."""
+    missing = object()
+    return getattr(in_package_classes()[class_name], name, missing) == value
 
 
 def is_finished(folder: Path, settings: dict[str, Any], class_name: str | None = None) -> bool:
