@@ -8,6 +8,7 @@ import torch as th
 
 from sb3_dcrl import DCRL_DFI
 from sb3_dcrl.common.dynamics import EnsembleDynamicsModel
+from sb3_dcrl.common.policies import dff_level
 from sb3_dcrl.common.rollouts import model_batch
 from sb3_dcrl.dcrl_dfi.dcrl_dfi import IN_DISTRIBUTION, OOD, SLIGHTLY_OOD, classify_regions
 
@@ -143,6 +144,28 @@ def test_an_explicit_clip_must_exceed_epsilon2(pendulum_data, pendulum_env) -> N
         DCRL_DFI("MlpPolicy", pendulum_env, dataset=pendulum_data, epsilon=0.1, epsilon2=0.5, d_max=0.3, **FAST)
 
 
+def check_lower_bound_distances(model, batch, obs, actions, distances) -> None:
+    """After the step's check (:meth:`DCRL_DFI._search_undominated`), each lower-bound distance is the exact
+    min(d, d_max) (brute force), except where both levels' DFF members dominate the cost of the distance held, an
+    upper bound of the exact one: there the loss terms are zero at either distance."""
+    constraint = model.constraint
+    with th.no_grad():
+        bound_f = model.critic.dff(obs, actions)
+    if batch.extra_skipped is not None:
+        assert batch.extra_skipped.any()  # the shortcut is on by default, and the model rows defer to the step
+        distances = model._search_undominated(batch.extra_skipped[0], obs, actions, bound_f, distances)
+    keys = constraint._keys_scaled(obs.numpy(), actions.numpy())
+    brute = np.sqrt(((keys[:, None, :] - constraint.dataset_keys[None, :, :]) ** 2).sum(-1)).min(axis=1)
+    exact = np.minimum(brute, constraint.d_max)
+    held = distances[:, 0].numpy()
+    dominated = np.ones(len(held), dtype=bool)
+    for level, eps in enumerate(constraint.epsilons, start=1):
+        floor = dff_level(bound_f, level).min(dim=1).values.numpy()
+        dominated &= floor >= constraint.cost_from_distance(held, eps)
+    off = ~np.isclose(held, exact, rtol=1e-5, atol=1e-5)
+    assert (held[off] > exact[off]).all() and dominated[off].all()
+
+
 def test_the_lower_bound_pairs_follow_the_ladders_with_exact_costs(fitted_dfi) -> None:
     """Both DFF pairs take their lower bound at sampled pairs around (s, pi(s)) by default, each with its exact
     distance min(d, d_max) to the dataset keys (brute force here)."""
@@ -158,17 +181,12 @@ def test_the_lower_bound_pairs_follow_the_ladders_with_exact_costs(fitted_dfi) -
     assert not th.isclose(obs[1::rungs], batch.observations[1::rungs]).all()
     assert actions.abs().max() <= 1.0
     constraint = model.constraint
-    keys = constraint._keys_scaled(obs.numpy(), actions.numpy())
-    data_keys = constraint.dataset_keys
-    brute = np.sqrt(((keys[:, None, :] - data_keys[None, :, :]) ** 2).sum(-1)).min(axis=1)
-    np.testing.assert_allclose(distances[:, 0].numpy(), np.minimum(brute, constraint.d_max), rtol=1e-5, atol=1e-5)
+    check_lower_bound_distances(model, batch, obs, actions, distances)
     # Model rows carry their own sampled pairs, bounded by the candidates of their branch's dataset state.
     model_rows = model_batch(model.model_buffer, constraint, 40, model._step_actions, model._sample_lower_bound_pairs)
     m_obs, m_actions, m_distances = model._lower_bound_pairs(model_rows)
     assert th.equal(m_obs[::rungs], model_rows.observations[::rungs])
-    keys = constraint._keys_scaled(m_obs.numpy(), m_actions.numpy())
-    brute = np.sqrt(((keys[:, None, :] - data_keys[None, :, :]) ** 2).sum(-1)).min(axis=1)
-    np.testing.assert_allclose(m_distances[:, 0].numpy(), np.minimum(brute, constraint.d_max), rtol=1e-5, atol=1e-5)
+    check_lower_bound_distances(model, model_rows, m_obs, m_actions, m_distances)
     # Noise 0 on both is the first wording: the lower bound at (s, pi(s)), with the batch's own distances.
     model.dff_lower_bound_noise = model.dff_lower_bound_state_noise = 0.0
     try:
@@ -188,9 +206,10 @@ def test_the_lower_bound_pairs_follow_the_ladders_with_exact_costs(fitted_dfi) -
 
 @pytest.mark.parametrize("prefetch", [False, True])
 def test_leaving_out_dominated_lower_bound_searches_trains_the_same_dfi(pendulum_data, pendulum_env, prefetch) -> None:
-    """Lower-bound pairs whose DFF members dominate their cost bound at both levels are not searched (real rows in
-    the draw, model rows in model_batch), and are searched late where the step's own DFF no longer dominates: the
-    loss terms are zero either way, so the networks are bit-identical. A draw that claims every real pair dominated
+    """Lower-bound pairs whose DFF members dominate their cost bound at both levels are not searched: a batch drawn
+    ahead (prefetch) leaves out those its draw-time DFF dominates and searches late those the step's own DFF no
+    longer dominates; a batch drawn in the step (model rows, or no prefetch) lets the step's DFF decide. The loss
+    terms are zero either way, so the networks are bit-identical. A draw that claims every real pair dominated
     (floor +inf) sends all of them to the late search: still the same."""
     kwargs = {**FAST, "seed": 0, "prefetch": prefetch, "dff_lower_bound_coef": 1.0}
     models = {}
@@ -214,7 +233,12 @@ def test_leaving_out_dominated_lower_bound_searches_trains_the_same_dfi(pendulum
         models[variant] = model
     natural, late = models["skipped"].nn_timing, models["all late"].nn_timing
     assert natural["extra_skipped"] > 0 and models["searched"].nn_timing["extra_skipped"] == 0
-    assert late["extra_searched_late"] > natural["extra_searched_late"]
+    # Drawn in the step (no prefetch), the pairs are decided by the step's own DFF: all uncertified ones go late.
+    counts = ("extra_queries", "extra_skipped", "extra_searched_late")
+    if prefetch:
+        assert late["extra_searched_late"] > natural["extra_searched_late"]
+    else:
+        assert all(late[key] == natural[key] for key in counts)
     reference = models["searched"]
     for variant in ("skipped", "all late"):
         model = models[variant]

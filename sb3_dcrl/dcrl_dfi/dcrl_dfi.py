@@ -296,23 +296,30 @@ class DCRL_DFI(DFFActorCritic):
         return self.dff_lower_bound_noise > 0.0 or self.dff_lower_bound_state_noise > 0.0
 
     def _sample_lower_bound_pairs(
-        self, obs: th.Tensor, policy_actions: th.Tensor
+        self, obs: th.Tensor, policy_actions: th.Tensor, ahead: bool = False
     ) -> tuple[th.Tensor | None, th.Tensor, th.Tensor | None]:
         """``(s + sigma'_i std xi', pi(s) + sigma_i xi)`` on the noise ladders (states ``None``: the batch's own),
-        and the DFF floor of the dominated-pair shortcut (``None`` without it)."""
+        and the DFF floor of the dominated-pair shortcut (``None`` without it; :meth:`_lower_bound_floor`)."""
         actions = lower_bound_actions(policy_actions, self.dff_lower_bound_noise)
         states = None
         if self.dff_lower_bound_state_noise > 0.0:
             states = lower_bound_states(obs, self.constraint.obs_std, self.dff_lower_bound_state_noise)
-        return states, actions, self._lower_bound_floor(obs if states is None else states, actions)
+        return states, actions, self._lower_bound_floor(obs if states is None else states, actions, ahead)
 
-    def _lower_bound_floor(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor | None:
-        """``min_k min_j (F(k)_j + epsk - eps1)`` at the pairs: a pair whose cost bound ``h_eps1(U)`` it reaches is
-        dominated at both levels, since ``h_epsk = h_eps1 + eps1 - epsk`` for value costs (``None``: no shortcut)."""
+    def _lower_bound_floor(self, obs: th.Tensor, actions: th.Tensor, ahead: bool) -> th.Tensor | None:
+        """Which pairs the search may leave out, by their floor (``None``: the shortcut is off).
+
+        For a batch drawn ``ahead`` of its step (prefetching), ``min_k min_j (F(k)_j + epsk - eps1)`` at the pairs
+        now: a pair whose cost bound ``h_eps1(U)`` it reaches is dominated at both levels, since
+        ``h_epsk = h_eps1 + eps1 - epsk`` for value costs, and the worker leaves it out. Otherwise the step's own DFF
+        values decide (:meth:`_search_undominated`), so the floor is ``+inf`` and no DFF pass is spent here.
+        """
         if not (self.skip_dominated_lower_bound_queries and self.dff_lower_bound_coef > 0.0):
             return None
         if self.constraint.cost_kind != "value":
             return None
+        if not ahead:
+            return th.full((len(actions),), float("inf"), device=actions.device)
         eps1 = self.constraint.epsilons[0]
         with th.no_grad():
             f = self.critic.dff(obs, actions)
@@ -325,7 +332,9 @@ class DCRL_DFI(DFFActorCritic):
         draw = super()._draw(batch_size, with_target_values)
         if not self._samples_lower_bound:
             return draw
-        obs, actions, floor = self._sample_lower_bound_pairs(draw.samples.observations, draw.actions.policy)
+        assert self.batch_distances is not None
+        ahead = self.batch_distances.prefetches
+        obs, actions, floor = self._sample_lower_bound_pairs(draw.samples.observations, draw.actions.policy, ahead)
         return draw._replace(
             extra_actions=actions[None],
             extra_observations=None if obs is None else obs[None],
