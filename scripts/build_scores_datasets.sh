@@ -1,12 +1,19 @@
 #!/usr/bin/env bash
 # Build the D4RL-style datasets of the scores grid (docs/datasets.md's commands), skipping files that exist.
-#   BEHAVIOR=<folder of the behaviour-policy zips> DATA=<output folder> bash scripts/build_scores_datasets.sh
+#   BEHAVIOR=<folder of the behaviour-policy zips> DATA=<output folder> bash scripts/build_scores_datasets.sh [name ...]
+# Names (e.g. hopper-medium-v5) build only those; none builds all seven.
 set -u
 B="${BEHAVIOR:?set BEHAVIOR to the folder of the behaviour-policy zips}"
 D="${DATA:-$HOME/.sb3_dcrl/datasets}"
 export OMP_NUM_THREADS=1
 mkdir -p "$D"
-mk() { out="$1"; shift; [ -s "$out" ] && { echo "have $out"; return; }; python -m sb3_dcrl.datasets make "$@" --out "$out" --no-progress || echo "FAILED $out"; }
+ONLY=" $* "
+mk() {
+    out="$1"; shift
+    [ "$ONLY" != "  " ] && [[ "$ONLY" != *" $(basename "$out" .hdf5) "* ]] && return
+    [ -s "$out" ] && { echo "have $out"; return; }
+    python -m sb3_dcrl.datasets make "$@" --out "$out" --no-progress || echo "FAILED $out"
+}
 mk "$D/hopper-medium-v5.hdf5" --env Hopper-v5 --kind medium --policy "$B/sac_hopper.zip" --transitions 100000
 mk "$D/halfcheetah-medium-v5.hdf5" --env HalfCheetah-v5 --kind medium --policy "$B/ars_halfcheetah.zip" --obs-norm "$B/ars_halfcheetah_obs_norm.npz" --transitions 100000
 mk "$D/walker2d-medium-v5.hdf5" --env Walker2d-v5 --kind medium --policy "$B/ars_walker2d.zip" --obs-norm "$B/ars_walker2d_obs_norm.npz" --transitions 100000
