@@ -43,8 +43,9 @@ def main() -> int:
             failures += 1
             continue
         dataset = load_dataset(str(path))
-        env = gym.make(dataset.metadata["env_id"])
-        epsilon = DatasetConstraint(dataset, beta=2.0, action_space=env.action_space).epsilon
+        action_space = gym.make(dataset.metadata["env_id"]).action_space
+        assert isinstance(action_space, gym.spaces.Box)
+        epsilon = DatasetConstraint(dataset, beta=2.0, action_space=action_space).epsilon
         same = recorded == {epsilon}
         failures += not same
         print(f"{'same' if same else 'DIFFERS'}     {name}: epsilon {epsilon!r}, archived {sorted(recorded)}")
