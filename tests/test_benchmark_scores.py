@@ -145,6 +145,18 @@ def test_report_marks_the_best_cell_and_where_dcrl_loses():
     assert "| d | 40.5 ± 0.5 (n = 2) | 30.5 ± 0.5 (n = 2) | **60.5 ± 0.5 (n = 2)** |" in table
     (line,) = bs.where_dcrl_loses(rows)
     assert "DCRL-DFG, 40.5" in line and "IQL (d3rlpy) (60.5)" in line and "PRDC ablation" not in line
+    assert bs.where_dcrl_wins(rows) == []
+    # Without IQL DCRL is at or above every other algorithm; a screened variant of DCRL itself is no other algorithm.
+    variant = {"dataset": "d", "algo": "dfg_plain", "seed": 0, "steps": 10, "final_score": 90.0, "train_seconds": 1.0}
+    plain = {"label": "DCRL-DFG, plain term", "class": "DCRL_DFG", "kwargs": {"dff_hinge": False}}
+    screen = bs.ScoresConfig(
+        "t", ["d"], ["dcrl_dfg", "dfg_plain", "prdc_ablation"], [0, 1], 10, 5, 1, 1, variants={"dfg_plain": plain}
+    )
+    fewer = bs.summarize([r for r in runs if r["algo"] != "iql"] + [variant], screen)
+    (win,) = bs.where_dcrl_wins(fewer, variants=["dfg_plain"])
+    assert "DCRL-DFG, 40.5) is at or above" in win and "PRDC ablation" in win and "plain term" not in win
+    assert bs.where_dcrl_loses(fewer, variants=["dfg_plain"]) == []
+    assert len(bs.where_dcrl_loses(fewer)) == 1  # counted as another algorithm when not named
 
 
 def test_report_lists_runs_made_with_other_defaults():

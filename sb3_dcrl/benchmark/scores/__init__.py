@@ -56,6 +56,7 @@ from sb3_dcrl.benchmark.scores.report import (
     stale_defaults,
     summarize,
     where_dcrl_loses,
+    where_dcrl_wins,
     write_report,
 )
 from sb3_dcrl.benchmark.scores.store import (
@@ -103,5 +104,6 @@ __all__ = [
     "train_in_package",
     "train_peer",
     "where_dcrl_loses",
+    "where_dcrl_wins",
     "write_report",
 ]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -139,26 +139,52 @@ def markdown_table(config: ScoresConfig, rows: Sequence[dict[str, Any]], column:
     return "\n".join(lines)
 
 
-def where_dcrl_loses(rows: Sequence[dict[str, Any]]) -> list[str]:
-    """One line per dataset where the better DCRL variant scores below another algorithm."""
-    lines = []
+DCRL_ALGORITHMS = ("dcrl_dfg", "dcrl_dfi")
+
+
+def _dcrl_standing(
+    rows: Sequence[dict[str, Any]], variants: Iterable[str] = ()
+) -> list[tuple[str, dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]]:
+    """Per dataset: the better DCRL variant's row and the other algorithms' rows above it and at or below it, best
+    first. ``variants`` (a configuration's screened variants of DCRL itself) are left out of the comparison."""
+    left_out = set(variants)
+    standing = []
     for dataset in dict.fromkeys(r["dataset"] for r in rows):
         group = {r["algo"]: r for r in rows if r["dataset"] == dataset}
-        dcrl = [group[a] for a in ("dcrl_dfg", "dcrl_dfi") if a in group]
+        dcrl = [group[a] for a in DCRL_ALGORITHMS if a in group]
         if not dcrl:
             continue
         best = max(dcrl, key=lambda r: r["score_mean"])
-        above = sorted(
-            (r for a, r in group.items() if a not in ("dcrl_dfg", "dcrl_dfi") and r["score_mean"] > best["score_mean"]),
-            key=lambda r: -r["score_mean"],
+        others = sorted(
+            (r for a, r in group.items() if a not in DCRL_ALGORITHMS and a not in left_out), key=lambda r: -r["score_mean"]
         )
-        if above:
-            lines.append(
-                f"- **{dataset}**: the better DCRL variant ({best['label']}, {best['score_mean']:.1f}) is below "
-                + ", ".join(f"{r['label']} ({r['score_mean']:.1f})" for r in above)
-                + "."
-            )
-    return lines
+        above = [r for r in others if r["score_mean"] > best["score_mean"]]
+        standing.append((dataset, best, above, [r for r in others if r["score_mean"] <= best["score_mean"]]))
+    return standing
+
+
+def _listed(rows: Sequence[dict[str, Any]]) -> str:
+    return ", ".join(f"{r['label']} ({r['score_mean']:.1f})" for r in rows)
+
+
+def where_dcrl_loses(rows: Sequence[dict[str, Any]], variants: Iterable[str] = ()) -> list[str]:
+    """One line per dataset where the better DCRL variant scores below another algorithm (``variants``, the
+    configuration's screened variants of DCRL itself, are not counted as other algorithms)."""
+    return [
+        f"- **{dataset}**: the better DCRL variant ({best['label']}, {best['score_mean']:.1f}) is below {_listed(above)}."
+        for dataset, best, above, _ in _dcrl_standing(rows, variants)
+        if above
+    ]
+
+
+def where_dcrl_wins(rows: Sequence[dict[str, Any]], variants: Iterable[str] = ()) -> list[str]:
+    """One line per dataset where the better DCRL variant scores at or above every other algorithm of the table."""
+    return [
+        f"- **{dataset}**: the better DCRL variant ({best['label']}, {best['score_mean']:.1f}) is at or above "
+        f"{_listed(below)}."
+        for dataset, best, above, below in _dcrl_standing(rows, variants)
+        if not above and below
+    ]
 
 
 def machines_section(results: Sequence[dict[str, Any]]) -> list[str]:
@@ -358,7 +384,8 @@ def paired_section(config: ScoresConfig, results: Sequence[dict[str, Any]]) -> l
 def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plot_name: str = "curves.png") -> str:
     """The report: budget, table, where DCRL loses and the curves, all from ``results``."""
     rows = summarize(results, config)
-    losses = where_dcrl_loses(rows) or ["- nowhere in this table."]
+    losses = where_dcrl_loses(rows, config.variants) or ["- nowhere in this table."]
+    wins = where_dcrl_wins(rows, config.variants) or ["- nowhere in this table."]
     stale = stale_defaults(results, config)
     if stale:
         stale = [
@@ -385,6 +412,12 @@ def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plo
             "",
             markdown_table(config, rows, column="best"),
             *(["", *config.notes] if config.notes else []),
+            "",
+            "Where DCRL wins (the better of DCRL-DFG and DCRL-DFI at or above every other algorithm's mean; the "
+            "configuration's screened variants of DCRL itself are not counted as other algorithms, and n is small: "
+            "the paired section below says what the seeds can tell apart):",
+            "",
+            *wins,
             "",
             "Where DCRL loses (the better of DCRL-DFG and DCRL-DFI below another algorithm's mean):",
             "",
