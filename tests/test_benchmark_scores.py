@@ -422,3 +422,23 @@ def test_the_end_of_training_ood_rate_is_the_exact_share_beyond_epsilon(toycar_f
     assert support["ood_rate"] == pytest.approx(float((distance > constraint.epsilon).mean()))
     assert support["states"] == 400 and support["episodes"] == 2 and support["visited_pairs"] > 0
     assert 0.0 <= support["ood_rate_visited"] <= 1.0
+
+
+def test_the_report_lists_the_cells_short_of_seeds_with_why():
+    """Every cell with fewer finished seeds than the configuration's is listed, with the configuration's reason
+    where it gives one; a dataset without any run is one line; a reason for an unknown algorithm is refused."""
+    reason = {"iql": {"d": "too slow here"}}
+    config = bs.ScoresConfig("t", ["d", "e"], ["dcrl_dfg", "bc", "iql"], [0, 1], 10, 5, 1, 1, not_run=reason)
+    runs = [
+        {"dataset": "d", "algo": a, "seed": s, "steps": 10, "final_score": 1.0, "train_seconds": 1.0}
+        for a, seeds in (("dcrl_dfg", (0, 1)), ("bc", (0,)))
+        for s in seeds
+    ]
+    lines = bs.cells_without_result(config, bs.summarize(runs, config))
+    assert lines == [
+        "- d, BC: n = 1 of 2 seeds; not run yet",
+        "- d, IQL (d3rlpy): n = 0 of 2 seeds; too slow here",
+        "- e: no cell run yet",
+    ]
+    with pytest.raises(ValueError, match="not_run names unknown algorithms"):
+        bs.ScoresConfig("t", ["d"], ["dcrl_dfg"], [0], 10, 5, 1, 1, not_run={"iqll": {"*": "typo"}})

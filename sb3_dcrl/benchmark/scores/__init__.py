@@ -48,6 +48,7 @@ from sb3_dcrl.benchmark.scores.grid import (
     train_peer,
 )
 from sb3_dcrl.benchmark.scores.report import (
+    cells_without_result,
     collect_results,
     hyperparameter_table,
     markdown_table,
@@ -78,6 +79,7 @@ __all__ = [
     "DatasetInfo",
     "ScoresConfig",
     "algorithm_label",
+    "cells_without_result",
     "check_peer_python",
     "claim_run",
     "cli",

@@ -71,6 +71,9 @@ class ScoresConfig:
     :param checkpoint_every: gradient steps between checkpoints of a run (a multiple of ``eval_every``;
         ``None``: at every evaluation); a stopped run resumes from its last checkpoint
     :param notes: markdown lines printed under the tables (e.g. published figures to compare with)
+    :param not_run: why cells stay without a result, ``{algorithm: {dataset label or "*": reason}}``: the report
+        lists every (dataset, algorithm) cell without a finished run, with this reason where one is given
+        (the grid still runs such a cell when asked to)
     """
 
     name: str
@@ -87,6 +90,7 @@ class ScoresConfig:
     variants: dict[str, dict[str, Any]] = field(default_factory=dict)
     checkpoint_every: int | None = None
     notes: list[str] = field(default_factory=list)
+    not_run: dict[str, dict[str, str]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for key, variant in self.variants.items():
@@ -99,6 +103,10 @@ class ScoresConfig:
         unknown = [a for a in self.algorithms if a not in ALGORITHMS and a not in self.variants]
         if unknown:
             raise ValueError(f"Unknown algorithms {unknown}: choose from {[*ALGORITHMS, *self.variants]}.")
+        # Known names only (a typo is refused); a screen's base may give reasons for algorithms it leaves out.
+        strays = [a for a in self.not_run if a not in ALGORITHMS and a not in self.variants]
+        if strays:
+            raise ValueError(f"not_run names unknown algorithms {strays}: choose from {[*ALGORITHMS, *self.variants]}.")
         if self.checkpoint_every is not None and (self.checkpoint_every < 1 or self.checkpoint_every % self.eval_every):
             raise ValueError(
                 f"checkpoint_every ({self.checkpoint_every}) must be a multiple of eval_every ({self.eval_every})."

@@ -187,6 +187,26 @@ def where_dcrl_wins(rows: Sequence[dict[str, Any]], variants: Iterable[str] = ()
     ]
 
 
+def cells_without_result(config: ScoresConfig, rows: Sequence[dict[str, Any]]) -> list[str]:
+    """One line per (dataset, algorithm) cell of ``config`` with fewer finished seeds than it asks for, and why
+    where the configuration says (:attr:`ScoresConfig.not_run`), else "not run yet"; a dataset without any
+    finished run is one line."""
+    seeds = {(r["dataset"], r["algo"]): r["seeds"] for r in rows}
+    lines = []
+    for dataset in (dataset_label(spec) for spec in config.datasets):
+        if not any(d == dataset for d, _ in seeds):
+            lines.append(f"- {dataset}: no cell run yet")
+            continue
+        for algo in config.algorithms:
+            n = seeds.get((dataset, algo), 0)
+            if n >= len(config.seeds):
+                continue
+            reasons = config.not_run.get(algo, {})
+            why = reasons.get(dataset, reasons.get("*", "not run yet"))
+            lines.append(f"- {dataset}, {algorithm_label(algo, config)}: n = {n} of {len(config.seeds)} seeds; {why}")
+    return lines
+
+
 def machines_section(results: Sequence[dict[str, Any]]) -> list[str]:
     """A warning under the time table when its runs come from more than one kind of machine (or none is recorded)."""
     machines: dict[str, int] = {}
@@ -386,6 +406,7 @@ def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plo
     rows = summarize(results, config)
     losses = where_dcrl_loses(rows, config.variants) or ["- nowhere in this table."]
     wins = where_dcrl_wins(rows, config.variants) or ["- nowhere in this table."]
+    missing = cells_without_result(config, rows)
     stale = stale_defaults(results, config)
     if stale:
         stale = [
@@ -423,6 +444,7 @@ def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plo
             "",
             *losses,
             "",
+            *(["Cells with fewer finished seeds than the configuration's:", "", *missing, ""] if missing else []),
             *paired_section(config, results),
             f"![learning curves]({plot_name})",
             "",
