@@ -52,3 +52,36 @@ def run_doc_blocks(page: str, n_blocks: int) -> dict:
     for block in blocks:
         exec(compile(block, f"docs/{page}", "exec"), namespace)
     return namespace
+
+
+def train_dominance_variants(make_model, steps: int) -> dict:
+    """The three trainings that test the dominated lower-bound shortcut: every pair searched (``"searched"``),
+    dominated pairs left out (``"skipped"``), and left out with a draw that claims every pair dominated, floor
+    +inf (``"all late"``: every uncertified pair takes the late search). ``make_model(skip)`` builds a model with
+    ``skip_dominated_lower_bound_queries=skip``."""
+    models = {}
+    for variant in ("searched", "skipped", "all late"):
+        model = make_model(variant != "searched")
+        if variant == "all late":
+            draw = model.batch_distances.draw
+
+            def optimistic(batch_size, with_target_values, draw=draw):
+                drawn = draw(batch_size, with_target_values)
+                return drawn._replace(extra_floor=th.full_like(drawn.extra_floor, float("inf")))
+
+            model.batch_distances.draw = optimistic
+        model.learn(steps)
+        models[variant] = model
+    return models
+
+
+def assert_same_training(reference, model, label: str) -> None:
+    """Bit-identical policies (actor, critics, DFFs and their targets) and critic optimiser states."""
+    for (name, a), b in zip(reference.policy.state_dict().items(), model.policy.state_dict().values(), strict=True):
+        assert th.equal(a, b), (label, name)
+    states = zip(
+        reference.critic.optimizer.state_dict()["state"].values(),
+        model.critic.optimizer.state_dict()["state"].values(),
+        strict=True,
+    )
+    assert all(th.equal(a[key], b[key]) for a, b in states for key in a), label

@@ -212,25 +212,12 @@ def test_leaving_out_dominated_lower_bound_searches_trains_the_same_dfi(pendulum
     terms are zero either way, so the networks are bit-identical. A draw that claims every real pair dominated
     (floor +inf) sends all of them to the late search: still the same."""
     kwargs = {**FAST, "seed": 0, "prefetch": prefetch, "dff_lower_bound_coef": 1.0}
-    models = {}
-    for variant in ("searched", "skipped", "all late"):
-        model = DCRL_DFI(
-            "MlpPolicy",
-            pendulum_env,
-            dataset=pendulum_data,
-            skip_dominated_lower_bound_queries=variant != "searched",
-            **kwargs,
-        )
-        if variant == "all late":
-            draw = model.batch_distances.draw
+    from conftest import assert_same_training, train_dominance_variants
 
-            def optimistic(batch_size, with_target_values, draw=draw):
-                drawn = draw(batch_size, with_target_values)
-                return drawn._replace(extra_floor=th.full_like(drawn.extra_floor, float("inf")))
+    def make_model(skip):
+        return DCRL_DFI("MlpPolicy", pendulum_env, dataset=pendulum_data, skip_dominated_lower_bound_queries=skip, **kwargs)
 
-            model.batch_distances.draw = optimistic
-        model.learn(120)
-        models[variant] = model
+    models = train_dominance_variants(make_model, 120)
     natural, late = models["skipped"].nn_timing, models["all late"].nn_timing
     assert natural["extra_skipped"] > 0 and models["searched"].nn_timing["extra_skipped"] == 0
     # Drawn in the step (no prefetch), the pairs are decided by the step's own DFF: all uncertified ones go late.
@@ -239,8 +226,5 @@ def test_leaving_out_dominated_lower_bound_searches_trains_the_same_dfi(pendulum
         assert late["extra_searched_late"] > natural["extra_searched_late"]
     else:
         assert all(late[key] == natural[key] for key in counts)
-    reference = models["searched"]
     for variant in ("skipped", "all late"):
-        model = models[variant]
-        for (name, a), b in zip(reference.policy.state_dict().items(), model.policy.state_dict().values(), strict=True):
-            assert th.equal(a, b), (variant, name)
+        assert_same_training(models["searched"], models[variant], variant)

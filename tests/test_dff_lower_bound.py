@@ -202,40 +202,20 @@ def test_leaving_out_dominated_lower_bound_searches_trains_the_same_networks(pen
     step's own DFF no longer dominates: the loss term is zero either way, so training is bit-identical. A draw
     that claims every pair dominated (floor +inf) sends every uncertified pair to the late search: still the same."""
     kwargs = {**SMALL, "prefetch": prefetch, "dff_lower_bound_noise": 1.0, "dff_lower_bound_state_noise": 1.0}
-    models = {}
-    for variant in ("searched", "skipped", "all late"):
-        model = DCRL_DFG(
-            "MlpPolicy",
-            pendulum_env,
-            dataset=pendulum_data,
-            skip_dominated_lower_bound_queries=variant != "searched",
-            **kwargs,
-        )
-        if variant == "all late":
-            draw = model.batch_distances.draw
+    from conftest import train_dominance_variants
 
-            def optimistic(batch_size, with_target_values, draw=draw):
-                drawn = draw(batch_size, with_target_values)
-                return drawn._replace(extra_floor=th.full_like(drawn.extra_floor, float("inf")))
+    def make_model(skip):
+        return DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, skip_dominated_lower_bound_queries=skip, **kwargs)
 
-            model.batch_distances.draw = optimistic
-        model.learn(300)
-        models[variant] = model
+    models = train_dominance_variants(make_model, 300)
     natural, late = models["skipped"].nn_timing, models["all late"].nn_timing
     assert natural["extra_queries"] >= 300 * 64  # (one more batch when prefetching: the queued one)
     assert natural["extra_skipped"] > 200 and models["searched"].nn_timing["extra_skipped"] == 0
     assert late["extra_skipped"] > natural["extra_skipped"] and late["extra_searched_late"] > 1000
-    reference = models["searched"]
+    from conftest import assert_same_training
+
     for variant in ("skipped", "all late"):
-        model = models[variant]
-        for (name, a), b in zip(reference.policy.state_dict().items(), model.policy.state_dict().values(), strict=True):
-            assert th.equal(a, b), (variant, name)
-        states = zip(
-            reference.critic.optimizer.state_dict()["state"].values(),
-            model.critic.optimizer.state_dict()["state"].values(),
-            strict=True,
-        )
-        assert all(th.equal(a[key], b[key]) for a, b in states for key in a), variant
+        assert_same_training(models["searched"], models[variant], variant)
 
 
 def test_a_lower_bound_every_second_step_weighs_it_twice(pendulum_data, pendulum_env, monkeypatch):

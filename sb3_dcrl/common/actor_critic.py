@@ -21,7 +21,7 @@ from stable_baselines3.common.utils import polyak_update
 from sb3_dcrl.common.constraint import CostKind, DatasetConstraint, SearchKind
 from sb3_dcrl.common.distances import TIMING_KEYS, BatchDistances, BatchDraw, PrefetchingBatchDistances, StepActions
 from sb3_dcrl.common.offline import DatasetSpec, OfflineAlgorithm
-from sb3_dcrl.common.policies import DFF_TWINS, DCRLPolicy, EnsembleValues
+from sb3_dcrl.common.policies import DFF_TWINS, DCRLPolicy, EnsembleValues, dff_level
 
 AlgorithmClass = TypeVar("AlgorithmClass", bound="type[DFFActorCritic]")
 
@@ -270,6 +270,37 @@ class DFFActorCritic(OfflineAlgorithm):
         targets ``F_j_target(s', a')`` at the DFF's next action."""
         with th.no_grad():
             return self.critic_target.values(next_obs, next_actions, None if self.dff_target_noise else dff_next_actions)
+
+    def _dff_floor(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """``min_k min_j (F(k)_j + epsk - eps1)`` at the pairs, without gradients. A lower-bound pair whose cost bound
+        ``h_eps1(U)`` this reaches is dominated at every level (``h_epsk = h_eps1 + eps1 - epsk`` for value costs;
+        with one level, for any cost): its loss terms are zero at any distance, so its search can be left out
+        (:func:`~sb3_dcrl.common.distances.dominated_queries`)."""
+        epsilons = self.constraint.epsilons[: self.dff_levels]
+        with th.no_grad():
+            f = self.critic.dff(obs, actions)
+            levels = enumerate(epsilons, start=1)
+            shifted = [dff_level(f, self._level(k)).min(dim=1).values + (eps - epsilons[0]) for k, eps in levels]
+        return th.stack(shifted).min(dim=0).values
+
+    def _search_undominated(
+        self, skipped: th.Tensor, obs: th.Tensor, actions: th.Tensor, bound_f: th.Tensor, distances: th.Tensor
+    ) -> th.Tensor:
+        """The lower-bound distances with the exact one of every ``skipped`` pair that the step's DFF values
+        ``bound_f`` do not dominate at some level (some ``F(k)_j < h_epsk(U)``), searched now; the pairs still
+        dominated keep ``min(U, d_max)``, where every level's loss term is zero as at the exact distance."""
+        assert self.batch_distances is not None
+        cost = self.constraint.cost_from_distance
+        with th.no_grad():
+            undominated = th.zeros(len(distances), dtype=th.bool, device=distances.device)
+            for level, eps in enumerate(self.constraint.epsilons[: self.dff_levels], start=1):
+                undominated |= dff_level(bound_f, self._level(level)).min(dim=1).values < cost(distances, eps)[:, 0]
+            late = skipped[:, 0] & undominated
+        if not bool(late.any()):
+            return distances
+        distances = distances.clone()
+        distances[late] = self.batch_distances.search_now(obs[late], actions[late], distances[late])
+        return distances
 
     def _dual_ascent(self, violation: float) -> None:
         """``lambda <- clip(lambda + eta * violation, 0, lambda_max)``; nothing when ``lambda_lr = 0``."""

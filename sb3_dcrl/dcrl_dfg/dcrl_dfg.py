@@ -207,9 +207,7 @@ class DCRL_DFG(DFFActorCritic):
         if self.skip_dominated_lower_bound_queries and self.dff_lower_bound_coef > 0.0:
             assert draw.extra_actions is not None
             obs = draw.samples.observations if draw.extra_observations is None else draw.extra_observations[0]
-            with th.no_grad():
-                floor = self.critic.dff(obs, draw.extra_actions[0]).min(dim=1).values
-            draw = draw._replace(extra_floor=floor[None])
+            draw = draw._replace(extra_floor=self._dff_floor(obs, draw.extra_actions[0])[None])
         return draw
 
     def _lower_bound_actions(self, policy_actions: th.Tensor) -> th.Tensor:
@@ -257,7 +255,8 @@ class DCRL_DFG(DFFActorCritic):
         if self.trains_dff:
             bound_f = self.critic.dff(bound_obs, bound_actions) if bound_coef > 0.0 else bound_cost  # (unused at 0)
             if batch.extra_skipped is not None and batch.extra_distances is not None:
-                bound_cost = self._search_undominated(batch, bound_obs, bound_actions, bound_f, bound_cost)
+                skipped, distances = batch.extra_skipped[0], batch.extra_distances[0]
+                bound_cost = cost(self._search_undominated(skipped, bound_obs, bound_actions, bound_f, distances))
             f_loss, f_regression = dff_loss(data_values.dff, target_f, bound_f, bound_cost, bound_coef)
             loss = critic_loss + f_loss
             self._record("train/dff_loss", f_loss.item())
@@ -275,22 +274,6 @@ class DCRL_DFG(DFFActorCritic):
             self._actor_step(batch)
             self._update_targets()
         self.batch_distances.end_step(self._record)
-
-    def _search_undominated(
-        self, batch: TrainingBatch, obs: th.Tensor, actions: th.Tensor, bound_f: th.Tensor, bound_cost: th.Tensor
-    ) -> th.Tensor:
-        """The lower-bound costs with the exact cost of every skipped pair that the step's DFF values do not
-        dominate (some ``F_j < h(U)``), searched now; the pairs still dominated keep ``h(U)``, where the loss
-        term ``relu(h - F_j)^2`` is zero as it is at the exact ``h <= h(U)``."""
-        assert batch.extra_skipped is not None and batch.extra_distances is not None and self.batch_distances is not None
-        with th.no_grad():
-            late = batch.extra_skipped[0, :, 0] & (bound_f.min(dim=1).values < bound_cost[:, 0])
-        if not bool(late.any()):
-            return bound_cost
-        distance = self.batch_distances.search_now(obs[late], actions[late], batch.extra_distances[0][late])
-        bound_cost = bound_cost.clone()
-        bound_cost[late] = self.constraint.cost_from_distance(distance)
-        return bound_cost
 
     def _actor_step(self, batch: TrainingBatch) -> None:
         """``-(alpha / mean|Q1|) Q1 + lambda max_j F_j`` at ``pi(s)`` (+ PRDC's term, + the immediate cost), then

@@ -320,11 +320,7 @@ class DCRL_DFI(DFFActorCritic):
             return None
         if not ahead:
             return th.full((len(actions),), float("inf"), device=actions.device)
-        eps1 = self.constraint.epsilons[0]
-        with th.no_grad():
-            f = self.critic.dff(obs, actions)
-            levels = enumerate(self.constraint.epsilons, start=1)
-            return th.stack([dff_level(f, level).min(dim=1).values + (eps - eps1) for level, eps in levels]).min(dim=0).values
+        return self._dff_floor(obs, actions)
 
     def _draw(self, batch_size: int, with_target_values: bool) -> BatchDraw:
         """The base's batch of real transitions, plus its sampled lower-bound pairs, searched with the batch's
@@ -407,25 +403,6 @@ class DCRL_DFI(DFFActorCritic):
             self._actor_step(batch.observations)
             self._update_targets()
         self.batch_distances.end_step(self._record)
-
-    def _search_undominated(
-        self, skipped: th.Tensor, obs: th.Tensor, actions: th.Tensor, bound_f: th.Tensor, distances: th.Tensor
-    ) -> th.Tensor:
-        """The lower-bound distances with the exact one of every skipped pair that the step's DFF values do not
-        dominate at some level (some ``F(k)_j < h_epsk(U)``), searched now; the pairs still dominated keep
-        ``min(U, d_max)``, where both levels' loss terms are zero as at the exact distance."""
-        assert self.batch_distances is not None
-        cost = self.constraint.cost_from_distance
-        with th.no_grad():
-            undominated = th.zeros(len(distances), dtype=th.bool, device=distances.device)
-            for level, eps in enumerate(self.constraint.epsilons, start=1):
-                undominated |= dff_level(bound_f, level).min(dim=1).values < cost(distances, eps)[:, 0]
-            late = skipped[:, 0] & undominated
-        if not bool(late.any()):
-            return distances
-        distances = distances.clone()
-        distances[late] = self.batch_distances.search_now(obs[late], actions[late], distances[late])
-        return distances
 
     def _actor_step(self, obs: th.Tensor) -> None:
         """Region-wise actor loss on the mixed (real + model) batch states."""
