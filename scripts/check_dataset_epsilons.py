@@ -45,7 +45,8 @@ def main() -> int:
         dataset = load_dataset(str(path))
         action_space = gym.make(dataset.metadata["env_id"]).action_space
         assert isinstance(action_space, gym.spaces.Box)
-        epsilon = DatasetConstraint(dataset, beta=2.0, action_space=action_space).epsilon
+        # Built as the runs' support measurement builds it (scores.support): the package defaults.
+        epsilon = DatasetConstraint(dataset, action_space=action_space).epsilon
         same = recorded == {epsilon}
         failures += not same
         print(f"{'same' if same else 'DIFFERS'}     {name}: epsilon {epsilon!r}, archived {sorted(recorded)}")
