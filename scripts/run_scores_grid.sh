@@ -5,6 +5,7 @@
 #   DATA=~/data OUT=~/scores-100k PEER_PYTHON=~/venv-peers/bin/python nohup bash scripts/run_scores_grid.sh --algorithms bc td3_plus_bc iql prdc &
 #   DATA=~/data OUT=~/scores-100k nohup bash scripts/run_scores_grid.sh --algorithms dcrl_dfg prdc_ablation dcrl_dfi &
 # then the report: python -m sb3_dcrl.benchmark scores --config cpu-100k --out "$OUT" --report-only --docs docs
+# where each cell stands and the time left: python -m sb3_dcrl.benchmark scores --config cpu-100k --out "$OUT" --status
 # Finished runs are also kept in ARCHIVE (default docs/_static/scores-cpu-100k-runs, committed: a few kB a run),
 # and put back from there into OUT, so a grid on a new machine redoes none of them (scores.archive).
 set -u

@@ -8,6 +8,7 @@ final ``final_evaluations`` evaluations, then mean ± std over the seeds.
     python -m sb3_dcrl.benchmark scores --quick --out runs/scores-quick
     python -m sb3_dcrl.benchmark scores --config cpu-100k --out ~/scores --peer-python ~/venv-peers/bin/python
     python -m sb3_dcrl.benchmark scores --config cpu-100k --out ~/scores --report-only --docs docs
+    python -m sb3_dcrl.benchmark scores --config cpu-100k --out ~/scores --status
     python -m sb3_dcrl.benchmark scores --quick --out runs/scores-quick --launcher ray
 
 Configurations (``--config``): ``quick`` (CI: toy car, in-package algorithms, a few hundred steps),
@@ -19,7 +20,8 @@ BEAR) run in a separate Python with d3rlpy, given by ``--peer-python`` or ``$SB3
 
 The package: :mod:`.config` (what a grid is), :mod:`.store` (run folders, locks, checkpoints),
 :mod:`.grid` (running the cells, resumed where they stopped), :mod:`.report` (tables and curves from
-the folders), :mod:`.ray_launcher` (the cells as Ray tasks) and :mod:`.cli`.
+the folders), :mod:`.status` (where each cell stands, and the time left), :mod:`.ray_launcher` (the cells
+as Ray tasks) and :mod:`.cli`.
 """
 
 from sb3_dcrl.benchmark.scores.cli import cli

@@ -29,6 +29,12 @@ def cli(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="override its seeds")
     parser.add_argument("--checkpoint-every", type=int, default=None, help="override its steps between checkpoints")
     parser.add_argument("--report-only", action="store_true", help="build the report from stored runs, train nothing")
+    parser.add_argument(
+        "--status",
+        action="store_true",
+        help="print where every cell stands (finished, running, stopped at a checkpoint, not started, skipped) and the "
+        "training time left, train nothing (scores.status)",
+    )
     parser.add_argument("--no-report", action="store_true", help="train only (e.g. one cell of a distributed grid)")
     parser.add_argument("--docs", type=Path, default=None, help="also write docs/_static/scores-<config>.{md,png}")
     parser.add_argument("--launcher", choices=("local", "ray"), default="local", help="run the cells here or as Ray tasks")
@@ -59,6 +65,15 @@ def cli(argv: Sequence[str] | None = None) -> None:
         parser.error(str(error))
     out = args.out or Path("runs") / f"scores-{config.name}"
     failures: list[str] = []
+    if args.status:
+        import os
+
+        from sb3_dcrl.benchmark.scores.status import grid_status, status_markdown
+
+        sync_with_archive(out, args.archive)  # as --report-only: a run put back is a finished run
+        peer_python = args.peer_python or os.environ.get(PEER_PYTHON_ENV) or None
+        print(status_markdown(config, grid_status(config, out, peer_python)), end="")
+        return
     if args.support:
         # The archive first: a put-back run comes with its measurement (it has no checkpoint to measure).
         sync_with_archive(out, args.archive)

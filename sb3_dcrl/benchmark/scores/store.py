@@ -221,11 +221,8 @@ def claim_run(folder: Path) -> int | None:
         try:
             handle = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
         except FileExistsError:
-            try:
-                owner = int(lock.read_text().strip() or 0)
-            except (OSError, ValueError):
-                owner = 0
-            if owner > 0 and owner != os.getpid() and _process_exists(owner):
+            owner = lock_owner(folder)
+            if owner is not None and owner != os.getpid():
                 return owner
             lock.unlink(missing_ok=True)  # stale: its process is gone
             continue
@@ -238,6 +235,15 @@ def claim_run(folder: Path) -> int | None:
 def release_run(folder: Path) -> None:
     """Give the run folder back (see :func:`claim_run`)."""
     (folder / LOCK_FILE).unlink(missing_ok=True)
+
+
+def lock_owner(folder: Path) -> int | None:
+    """The live process that holds the run folder's lock, or ``None``: no lock, or one left by a process that is gone."""
+    try:
+        owner = int((folder / LOCK_FILE).read_text().strip() or 0)
+    except (OSError, ValueError):
+        return None
+    return owner if owner > 0 and _process_exists(owner) else None
 
 
 def _process_exists(pid: int) -> bool:

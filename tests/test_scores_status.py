@@ -1,0 +1,102 @@
+"""``scores --status``: where every cell of a grid stands, read from its folders without training."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from sb3_dcrl.benchmark import peers
+from sb3_dcrl.benchmark import scores as bs
+from sb3_dcrl.benchmark.scores import grid, status
+from sb3_dcrl.datasets.loaders import save_npz
+from sb3_dcrl.envs import toy_car
+
+
+@pytest.fixture(scope="module")
+def toycar_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "toycar-status.npz"
+    save_npz(toy_car.generate_dataset(1000, positive_fraction=0.5, seed=0), path)
+    return path
+
+
+def config_for(path, **overrides) -> bs.ScoresConfig:
+    values = {
+        "name": "status",
+        "datasets": [str(path)],
+        "envs": {str(path): toy_car.ENV_ID},
+        "algorithms": ["bc"],
+        "seeds": [0],
+        "steps": 20,
+        "eval_every": 10,
+        "eval_episodes": 1,
+        "final_evaluations": 1,
+    }
+    return bs.ScoresConfig(**{**values, **overrides})
+
+
+def a_dead_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_each_cell_is_classified_from_its_folder_and_the_time_left_comes_from_finished_runs(
+    toycar_file, tmp_path, monkeypatch
+):
+    monkeypatch.delenv(bs.PEER_PYTHON_ENV, raising=False)
+    (finished,) = bs.run_scores(config_for(toycar_file), tmp_path, progress=False)
+    config = config_for(toycar_file, seeds=[0, 1, 2, 3, 4], algorithms=["bc", "td3_plus_bc"])
+    info = grid.dataset_info(config, str(toycar_file))
+    folder = {seed: bs.run_dir(tmp_path, config, info.label, "bc", seed) for seed in range(5)}
+    evaluation = {"step": 10, "returns": [1.0], "seconds": 0.5}
+    for seed in (1, 2):  # a checkpoint at step 10 and its evaluation
+        folder[seed].mkdir(parents=True)
+        (folder[seed] / "settings.json").write_text(json.dumps(bs.run_settings(config, info, "bc", seed)))
+        peers.write_checkpoint(folder[seed], 10, lambda prefix: prefix.with_suffix(".pt").write_text("x"), [evaluation], 0.5)
+        peers.write_evaluations(folder[seed], [evaluation])
+    (folder[1] / "running.lock").write_text(str(os.getpid()))  # held by a live process
+    (folder[2] / "running.lock").write_text(str(a_dead_pid()))  # left by a process that is gone
+    folder[3].mkdir(parents=True)  # started under other settings: it will start again
+    (folder[3] / "settings.json").write_text(json.dumps({**bs.run_settings(config, info, "bc", 3), "steps": 999}))
+
+    cells = {(c.algo, c.seed): c for c in status.grid_status(config, tmp_path, peer_python=None)}
+    assert len(cells) == 10
+    assert cells["bc", 0].state == "finished" and cells["bc", 0].score == pytest.approx(finished["final_score"])
+    assert (cells["bc", 1].state, cells["bc", 1].step, cells["bc", 1].note) == ("running", 10, f"process {os.getpid()}")
+    assert (cells["bc", 2].state, cells["bc", 2].step) == ("stopped", 10)
+    assert cells["bc", 3].state == "not started" and "other settings" in cells["bc", 3].note
+    assert cells["bc", 4].state == "not started" and cells["bc", 4].step == 0
+    assert all(cells["td3_plus_bc", s].state == "skipped" for s in range(5))
+    assert "no peer Python" in cells["td3_plus_bc", 0].note
+    # The time left is the steps left at the finished run's training rate.
+    rate = finished["steps_per_second"]
+    assert cells["bc", 2].seconds_left == pytest.approx(10 / rate)
+    assert cells["bc", 4].seconds_left == pytest.approx(20 / rate)
+
+    text = status.status_markdown(config, list(cells.values()))
+    assert "10 cells, 1 finished, 1 running, 1 stopped, 2 not started, 5 skipped." in text
+    assert text.count("| toycar-status | BC |") == 4 and "5 cell(s) (td3_plus_bc)" in text
+    assert f"about {(10 / rate + 40 / rate) / 3600:.1f} h for 4 cell(s)" in text
+
+
+def test_a_missing_dataset_and_an_algorithm_without_a_finished_run(toycar_file, tmp_path):
+    config = config_for(toycar_file, datasets=[str(toycar_file), str(tmp_path / "absent.npz")])
+    config.envs[str(tmp_path / "absent.npz")] = toy_car.ENV_ID
+    cells = status.grid_status(config, tmp_path)
+    assert [c.state for c in cells] == ["skipped", "not started"]
+    assert cells[1].seconds_left is None  # no finished run of BC to take a rate from
+    text = status.status_markdown(config, cells)
+    assert "absent, 1 cell(s) (every algorithm)" in text and "| unknown |" in text
+    assert "1 cell(s) of algorithms with no finished run are not counted" in text
+
+
+def test_the_command_line_prints_the_status_and_trains_nothing(toycar_file, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(grid, "train_in_package", lambda *a, **k: pytest.fail("--status trained a run"))
+    spec = tmp_path / "config.json"
+    spec.write_text(json.dumps({**config_for(toycar_file).__dict__, "name": "status"}))
+    bs.cli(["--config", str(spec), "--out", str(tmp_path / "out"), "--status"])
+    assert "1 cells, 1 not started." in capsys.readouterr().out
