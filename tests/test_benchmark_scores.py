@@ -442,3 +442,31 @@ def test_the_report_lists_the_cells_short_of_seeds_with_why():
     ]
     with pytest.raises(ValueError, match="not_run names unknown algorithms"):
         bs.ScoresConfig("t", ["d"], ["dcrl_dfg"], [0], 10, 5, 1, 1, not_run={"iqll": {"*": "typo"}})
+
+
+def test_the_curves_give_each_algorithm_its_own_colour_and_one_legend_entry(monkeypatch, tmp_path):
+    import matplotlib.pyplot as plt
+
+    from sb3_dcrl.benchmark.scores.report import plot_curves
+
+    # The variant comes eleventh in the report's order: with ten colours it took DCRL-DFG's.
+    plain = {"label": "DCRL-DFG, plain term", "class": "DCRL_DFG", "kwargs": {"dff_hinge": False}}
+    config = bs.ScoresConfig(
+        "c", ["d1", "d2"], ["dcrl_dfg", "dcrl_dfi", "dfg_plain"], [0], 20, 10, 1, 1, variants={"dfg_plain": plain}
+    )
+    run = {"seed": 0, "steps_curve": [10, 20], "score_curve": [1.0, 2.0]}
+    results = [
+        {**run, "dataset": "d1", "algo": "dcrl_dfg"},
+        {**run, "dataset": "d1", "algo": "dfg_plain"},
+        {**run, "dataset": "d2", "algo": "dcrl_dfg"},
+        {**run, "dataset": "d2", "algo": "dcrl_dfi"},  # on the second dataset only
+    ]
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)
+    plot_curves(config, results, tmp_path / "curves.png")
+    (figure,) = figures
+    (legend,) = figure.legends
+    labels = [text.get_text() for text in legend.get_texts()]
+    assert sorted(labels) == sorted(bs.algorithm_label(a, config) for a in ("dcrl_dfg", "dcrl_dfi", "dfg_plain"))
+    colors = {tuple(handle.get_color()) for handle in legend.legend_handles}
+    assert len(colors) == 3

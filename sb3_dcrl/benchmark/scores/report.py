@@ -269,24 +269,34 @@ def plot_curves(config: ScoresConfig, results: Sequence[dict[str, Any]], path: s
     fig, axes = plt.subplots(n_rows, n_cols, figsize=(5.5 * n_cols, 4.2 * n_rows + 1.0), squeeze=False)
     for ax in axes.flat[len(datasets) :]:
         ax.set_visible(False)
-    colors = plt.get_cmap("tab10")
+    # One colour per algorithm that has results, the same in every panel (tab20 beyond ten of them).
+    shown = [a for a in report_order(config) if any(r["algo"] == a for r in results)]
+    palette = plt.get_cmap("tab10" if len(shown) <= 10 else "tab20")
+    color_of = {algo: palette(i % palette.N) for i, algo in enumerate(shown)}
     for ax, dataset in zip(axes.flat, datasets, strict=False):
-        for i, algo in enumerate(report_order(config)):
+        for algo in shown:
             runs = [r for r in results if r["dataset"] == dataset and r["algo"] == algo]
             if not runs:
                 continue
             curves = np.array([r["score_curve"] for r in runs])
             mean, std = curves.mean(0), curves.std(0)
             steps = np.array(runs[0]["steps_curve"])
-            ax.plot(steps, mean, color=colors(i % 10), label=algorithm_label(algo, config), lw=1.4)
-            ax.fill_between(steps, mean - std, mean + std, color=colors(i), alpha=0.15)
+            ax.plot(steps, mean, color=color_of[algo], label=algorithm_label(algo, config), lw=1.4)
+            ax.fill_between(steps, mean - std, mean + std, color=color_of[algo], alpha=0.15)
         counts = sorted({sum(r["dataset"] == dataset and r["algo"] == a for r in results) for a in report_order(config)} - {0})
         ax.set_title(f"{dataset} (n = {'–'.join(str(c) for c in dict.fromkeys([counts[0], counts[-1]]))} seeds)")
         ax.set_xlabel("gradient steps")
         ax.set_ylabel("normalised score")
         ax.grid(alpha=0.3)
     # One legend under the panels: inside a panel it hides the curves.
-    handles, labels = axes[0][0].get_legend_handles_labels()
+    # Every algorithm once, from whichever panel has it (not every algorithm ran on the first dataset).
+    entries: dict[str, Any] = {}
+    for ax in axes.flat[: len(datasets)]:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            entries.setdefault(label, handle)
+    order = [algorithm_label(a, config) for a in shown]
+    labels = [label for label in order if label in entries]
+    handles = [entries[label] for label in labels]
     fig.legend(handles, labels, loc="lower center", ncol=min(4, max(1, len(labels))), fontsize=9, frameon=False)
     fig.suptitle(
         f"{config.name}: {config.steps} steps, evaluation every {config.eval_every} ({config.eval_episodes} episodes)"
