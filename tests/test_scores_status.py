@@ -91,7 +91,7 @@ def test_a_missing_dataset_and_an_algorithm_without_a_finished_run(toycar_file, 
     assert cells[1].seconds_left is None  # no finished run of BC to take a rate from
     text = status.status_markdown(config, cells)
     assert "absent, 1 cell(s) (every algorithm)" in text and "| unknown |" in text
-    assert "1 cell(s) of algorithms with no finished run are not counted" in text
+    assert "Training left: unknown, no finished run of these algorithms yet (1 cell(s))." in text
 
 
 def test_the_command_line_prints_the_status_and_trains_nothing(toycar_file, tmp_path, monkeypatch, capsys):

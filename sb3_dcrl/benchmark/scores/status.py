@@ -181,8 +181,8 @@ def status_markdown(config: ScoresConfig, cells: Sequence[CellStatus]) -> str:
             algos = "every algorithm" if set(names) == set(config.algorithms) else ", ".join(names)
             lines.append(f"- {dataset}, {len(group)} cell(s) ({algos}): {note}")
     known = [c.seconds_left for c in to_run if c.seconds_left is not None]
-    if to_run:
-        unknown = len(to_run) - len(known)
+    unknown = len(to_run) - len(known)
+    if known:
         lines += [
             "",
             f"Training left: about {_hours(math.fsum(known))} for {len(known)} cell(s), one process at a time, at the "
@@ -190,4 +190,6 @@ def status_markdown(config: ScoresConfig, cells: Sequence[CellStatus]) -> str:
             "evaluations excluded"
             + (f"; {unknown} cell(s) of algorithms with no finished run are not counted." if unknown else "."),
         ]
+    elif unknown:
+        lines += ["", f"Training left: unknown, no finished run of these algorithms yet ({unknown} cell(s))."]
     return "\n".join(lines) + "\n"
