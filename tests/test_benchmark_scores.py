@@ -383,6 +383,16 @@ def test_the_paired_difference_by_hand():
     # The quantile beyond the table (scipy.stats.t.ppf(0.975, df) gives 2.039513, 2.008559 and 1.983972).
     assert [student_t_975(df) for df in (31, 50, 100)] == pytest.approx([2.039513, 2.008559, 1.983972], abs=1e-5)
     assert paired_difference(runs[:2], "dcrl_dfg", "prdc_ablation") is None  # one pair: no interval
+    # A screened variant is paired with the default and the ablation in the report.
+    from sb3_dcrl.benchmark.scores.report import paired_section
+
+    variant = {"label": "DFF alone", "class": "DCRL_DFG", "kwargs": {"nn_action_weight": 0.0}}
+    config = bs.ScoresConfig(
+        "s", ["a", "b"], ["dcrl_dfg", "dfg_alone", "prdc_ablation"], [0, 1], 10, 5, 1, 1, variants={"dfg_alone": variant}
+    )
+    alone = [{**r, "algo": "dfg_alone", "final_score": r["final_score"] + 1.0} for r in runs if r["algo"] == "dcrl_dfg"]
+    lines = "\n".join(paired_section(config, [*runs, *alone]))
+    assert "| DFF alone − DCRL-DFG | 4 | +1.00 ± 0.00 |" in lines and "| DFF alone − PRDC ablation" in lines
 
 
 def test_variants_are_checked_and_labelled():
