@@ -127,14 +127,29 @@ def test_the_actor_dff_term_by_hand():
     f_max.grad = None
     actor_dff_term(f_max).backward()
     th.testing.assert_close(f_max.grad, th.full((4,), 0.25))
+    # With a margin the pairs count from F > -margin on: relu([-0.35, 0.35, 1.15, 0.05]).
+    f_max.grad = None
+    margined = actor_dff_term(f_max, hinge=True, margin=0.15)
+    assert margined.item() == pytest.approx((0.35 + 1.15 + 0.05) / 4)
+    margined.backward()
+    th.testing.assert_close(f_max.grad, th.tensor([0.0, 0.25, 0.25, 0.25]))
+    with pytest.raises(ValueError, match="hinge"):
+        actor_dff_term(f_max, margin=0.15)
 
 
-@pytest.mark.parametrize("hinge", [False, True])
-def test_the_actor_loss_carries_the_chosen_dff_term(pendulum_data, pendulum_env, monkeypatch, hinge):
+@pytest.mark.parametrize(("hinge", "margin"), [(False, 0.0), (True, 0.0), (True, 0.5)])
+def test_the_actor_loss_carries_the_chosen_dff_term(pendulum_data, pendulum_env, monkeypatch, hinge, margin):
     """The recorded actor loss is -(alpha / mean|Q1|) mean Q1 + lambda * mean(max_j F_j), or with dff_hinge
-    lambda * mean(relu(max_j F_j)), at the step's pi(s) (no PRDC term: nn_action_weight=0)."""
+    lambda * mean(relu(max_j F_j + margin * epsilon)), at the step's pi(s) (no PRDC term: nn_action_weight=0)."""
     model = DCRL_DFG(
-        "MlpPolicy", pendulum_env, dataset=pendulum_data, dff_hinge=hinge, nn_action_weight=0.0, lambda_init=3.0, **SMALL
+        "MlpPolicy",
+        pendulum_env,
+        dataset=pendulum_data,
+        dff_hinge=hinge,
+        dff_hinge_margin=margin,
+        nn_action_weight=0.0,
+        lambda_init=3.0,
+        **SMALL,
     )
     model.learn(20)
     # DFF values centred on the batch's median, so that pairs lie on both sides of the hinge.
@@ -150,7 +165,9 @@ def test_the_actor_loss_carries_the_chosen_dff_term(pendulum_data, pendulum_env,
         q1, f_values = model.critic.q1_and_dff(batch.observations, model.actor(batch.observations))
     f_max = f_values.max(dim=1).values
     assert (f_max > 0).any() and (f_max < 0).any()
-    penalty = th.relu(f_max) if hinge else f_max
+    penalty = th.relu(f_max + margin * model.epsilon_) if hinge else f_max
+    if margin:  # the margin makes pairs inside the feasible zone count too
+        assert (penalty > 0).sum() > (f_max > 0).sum()
     expected = -model.alpha / q1.abs().mean() * q1.mean() + 3.0 * penalty.mean()
     model._train_stats.clear()
     model._actor_step(batch)
@@ -161,6 +178,7 @@ def test_the_actor_options_train(pendulum_data, pendulum_env):
     for options in (
         {"dff_term_normalized": True},
         {"dff_hinge": True},
+        {"dff_hinge_margin": 0.5},
         {"cost_action_weight": 1.0},
         {"lambda_lr": 0.01, "lambda_dual": "ood_rate", "lambda_ood_target": 0.0},
     ):
@@ -171,6 +189,11 @@ def test_the_actor_options_train(pendulum_data, pendulum_env):
     assert model.lambda_ >= 1.0
     with pytest.raises(ValueError, match="lambda_dual"):
         DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, lambda_dual="other")
+    for bad in ({"dff_hinge_margin": 1.5}, {"dff_hinge_margin": 0.5, "dff_hinge": False}):
+        with pytest.raises(ValueError, match="dff_hinge_margin"):
+            DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **bad)
+    with pytest.raises(ValueError, match="cost_kind"):
+        DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_hinge_margin=0.5, cost_kind="binary")
 
 
 def test_perturbed_lower_bound_states_get_exact_costs(pendulum_data, pendulum_env):

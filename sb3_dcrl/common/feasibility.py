@@ -100,7 +100,9 @@ def dff_loss(
     return regression + lower_bound_coef * lower, regression
 
 
-def actor_dff_term(f_max: th.Tensor, hinge: bool = False, normalize_floor: float | None = None) -> th.Tensor:
+def actor_dff_term(
+    f_max: th.Tensor, hinge: bool = False, normalize_floor: float | None = None, margin: float = 0.0
+) -> th.Tensor:
     """The DFF term of the actor's loss, before its weight ``lambda``.
 
     ``mean(max_j F_j(s, pi(s)))``, which pushes ``pi(s)`` toward lower ``F`` everywhere, down to the data's own
@@ -111,8 +113,12 @@ def actor_dff_term(f_max: th.Tensor, hinge: bool = False, normalize_floor: float
     :param hinge: penalise only ``F > 0``
     :param normalize_floor: when given, divide by ``mean|max_j F_j|`` (no gradient) clamped at this floor, as
         TD3+BC divides its Q term by ``mean|Q|``
+    :param margin: with ``hinge``, ``mean(relu(max_j F_j + margin))``: the pairs count from ``F > -margin`` on, so
+        that ``pi(s)`` is held that far inside the feasible zone ``F <= 0``
     """
-    term = (th.relu(f_max) if hinge else f_max).mean()
+    if margin and not hinge:
+        raise ValueError(f"a margin needs the hinged term, got margin={margin} without hinge.")
+    term = (th.relu(f_max + margin if margin else f_max) if hinge else f_max).mean()
     if normalize_floor is not None:
         term = term / f_max.abs().mean().detach().clamp(min=normalize_floor)
     return term

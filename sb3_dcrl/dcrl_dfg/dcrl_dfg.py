@@ -76,6 +76,11 @@ class DCRL_DFG(DFFActorCritic):
         is violated (the default since the 100k-step screen, docs/dcrl_dfg.md). False: ``lambda * mean(max_j F_j)``,
         the first wording, which also pushes a feasible ``pi(s)`` deeper into the data, down to its level
         ``-epsilon`` (models saved before the option existed train so)
+    :param dff_hinge_margin: with ``dff_hinge``, hold ``pi(s)`` this far inside the DFF's feasible zone, in units
+        of epsilon: the term is ``lambda * mean(relu(max_j F_j + margin * epsilon))``, in [0, 1] (0: at the
+        constraint's boundary ``F = 0``; 1: at the data's own level ``-epsilon``). A DFF is least exact at that
+        boundary, so a policy held on it crosses it at some states (measured: docs/dcrl_dfg.md). Needs the value
+        cost (with the binary cost the data's level is the boundary)
     :param cost_action_weight: weight of the exact immediate cost ``relu(h(s, pi(s)))`` in the actor loss,
         differentiable through the nearest dataset key of the batch (0: off)
     :param lambda_dual: what dual ascent on lambda (``lambda_lr > 0``) drives to zero: ``"dff"``, the mean of
@@ -100,6 +105,7 @@ class DCRL_DFG(DFFActorCritic):
     dff_lower_bound_state_noise = 0.0
     dff_term_normalized = False
     dff_hinge = False
+    dff_hinge_margin = 0.0
     cost_action_weight = 0.0
     lambda_dual = "dff"
     lambda_ood_target = 0.05
@@ -117,6 +123,7 @@ class DCRL_DFG(DFFActorCritic):
         "dff_lower_bound_freq",
         "dff_term_normalized",
         "dff_hinge",
+        "dff_hinge_margin",
         "skip_dominated_next_queries",
         "skip_dominated_lower_bound_queries",
         "lambda_dual",
@@ -143,6 +150,7 @@ class DCRL_DFG(DFFActorCritic):
         skip_dominated_lower_bound_queries: bool = True,
         dff_lower_bound_freq: int = 1,
         dff_hinge: bool = True,
+        dff_hinge_margin: float = 0.0,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -164,6 +172,12 @@ class DCRL_DFG(DFFActorCritic):
                 f"dff_lower_bound_freq must be >= 1, and 1 unless the lower bound is sampled (dff_lower_bound_noise, "
                 f"dff_lower_bound_uniform or dff_lower_bound_state_noise > 0), got {dff_lower_bound_freq}."
             )
+        if not 0.0 <= dff_hinge_margin <= 1.0 or (dff_hinge_margin > 0.0 and not dff_hinge):
+            raise ValueError(f"dff_hinge_margin must be in [0, 1], and 0 unless dff_hinge=True, got {dff_hinge_margin}.")
+        if dff_hinge_margin > 0.0 and kwargs.get("cost_kind", "value") != "value":
+            raise ValueError(
+                "dff_hinge_margin needs cost_kind='value': with the binary cost the data's level is the boundary."
+            )
         self.nn_action_weight = nn_action_weight
         self.skip_dominated_next_queries = skip_dominated_next_queries
         self.dff_lower_bound_noise = dff_lower_bound_noise
@@ -176,6 +190,7 @@ class DCRL_DFG(DFFActorCritic):
         self.skip_dominated_lower_bound_queries = skip_dominated_lower_bound_queries
         self.dff_lower_bound_freq = dff_lower_bound_freq
         self.dff_hinge = dff_hinge
+        self.dff_hinge_margin = dff_hinge_margin
         self._lower_bound_draws = 0
         super().__init__(policy, env, dataset=dataset, _init_setup_model=_init_setup_model, **kwargs)
 
@@ -289,7 +304,12 @@ class DCRL_DFG(DFFActorCritic):
             )
         q_weight = self.alpha / q1.abs().mean().detach().clamp(min=1e-6)
         # dff_term_normalized: like TD3+BC's alpha / mean|Q|, the DFF term at unit scale whatever epsilon and d_max.
-        f_term = actor_dff_term(f_max, self.dff_hinge, self.epsilon_ if self.dff_term_normalized else None)
+        f_term = actor_dff_term(
+            f_max,
+            self.dff_hinge,
+            self.epsilon_ if self.dff_term_normalized else None,
+            margin=self.dff_hinge_margin * self.epsilon_,
+        )
         actor_loss = -q_weight * q1.mean() + self.lambda_ * f_term
         if self.nn_action_weight > 0.0 or self.cost_action_weight > 0.0:
             nn_actions = self.replay_buffer._tensors["actions"][batch.nearest]  # type: ignore[union-attr]
