@@ -37,22 +37,15 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="also write the summary here (JSON)")
     args = parser.parse_args()
 
-    import d3rlpy
     import gymnasium as gym
     import h5py
     import torch
 
     torch.set_num_threads(1)
-    checkpoint = peers.read_checkpoint(args.run)
-    if checkpoint is None:
-        raise SystemExit(f"{args.run} has no checkpoint")
-    data = peers.load_mdp_dataset(args.dataset)
-    model = peers.make_peer(args.algo, args.env, int(checkpoint["step"]))
-    model.build_with_dataset(data)
-    scaler = model.config.observation_scaler
-    if scaler is not None:  # not in the checkpoint: training fits it on the dataset, so do the same
-        scaler.fit_with_transition_picker(data.episodes, d3rlpy.dataset.BasicTransitionPicker())
-    model.load_model(str(checkpoint["prefix"]) + ".d3rlpy.pt")
+    try:
+        model, checkpoint = peers.load_trained_peer(args.algo, args.dataset, args.env, args.run)
+    except FileNotFoundError as error:
+        raise SystemExit(str(error)) from error
     with h5py.File(args.dataset, "r") as f:
         observations, actions = np.asarray(f["observations"]), np.asarray(f["actions"])
     mean, std = observations.mean(0), observations.std(0)

@@ -6,6 +6,7 @@ import json
 import os
 import stat
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -432,6 +433,79 @@ def test_the_end_of_training_ood_rate_is_the_exact_share_beyond_epsilon(toycar_f
     assert support["ood_rate"] == pytest.approx(float((distance > constraint.epsilon).mean()))
     assert support["states"] == 400 and support["episodes"] == 2 and support["visited_pairs"] > 0
     assert 0.0 <= support["ood_rate_visited"] <= 1.0
+
+
+FAKE_PEER = """
+import sys
+import numpy as np
+sys.path.insert(0, {benchmark!r})
+import peers
+
+def policy_pairs(algo, dataset, env_id, run_dir, states_file, episodes, seed, out_file):
+    # A stand-in policy, a = 0.3 * (first action dims of s), and its "episodes": the first 7 states.
+    obs = np.load(states_file)["observations"]
+    actions = np.clip(0.3 * obs[:, :{act_dim}], -1, 1).astype(np.float32)
+    print(algo, env_id, episodes, seed, file=sys.stderr)
+    step = int(peers.read_checkpoint(run_dir)["step"])
+    np.savez(out_file, actions=actions, visited_observations=obs[:7], visited_actions=actions[:7], step=step)
+
+peers.policy_pairs = policy_pairs
+peers.main(sys.argv[1:])
+"""
+
+
+def fake_peer_python(tmp_path, act_dim: int, fail: bool = False) -> str:
+    """An executable that stands for the peer Python: it runs peers.py's own command line (the real parser) with a
+    stand-in for the d3rlpy policy, so that the contract between the two sides is what is tested."""
+    script = tmp_path / "fake_peer.py"
+    script.write_text(FAKE_PEER.format(benchmark=str(Path(peers.__file__).parent), act_dim=act_dim))
+    python = tmp_path / "fake_python"
+    body = "echo 'no d3rlpy here' >&2; exit 3" if fail else f'shift; exec {sys.executable} {script} "$@"'
+    python.write_text(f"#!/bin/sh\n{body}\n")
+    python.chmod(python.stat().st_mode | stat.S_IEXEC)
+    return str(python)
+
+
+def test_a_peer_run_is_measured_on_the_same_scale_through_the_peer_python(toycar_file, tmp_path):
+    """measure_peer_support: the peer Python acts at the drawn dataset states and in its episodes, and the rates
+    are the exact share beyond epsilon of its pairs (brute force); no checkpoint, or a failing peer, is an error."""
+    from sb3_dcrl.benchmark.scores.support import measure_peer_support
+    from sb3_dcrl.common.constraint import DatasetConstraint
+    from sb3_dcrl.datasets.registry import load_dataset
+
+    data = load_dataset(str(toycar_file))
+    env = gym.make(toy_car.ENV_ID)
+    act_dim = env.action_space.shape[0]
+    run = tmp_path / "run"
+    run.mkdir()
+    python = fake_peer_python(tmp_path, act_dim)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        measure_peer_support(run, "td3_plus_bc", toy_car.ENV_ID, data, toycar_file, python, states=300, episodes=2)
+    peers.write_checkpoint(run, 40, lambda prefix: None, [], 0.0)
+    measured = measure_peer_support(run, "td3_plus_bc", toy_car.ENV_ID, data, toycar_file, python, states=300, episodes=2)
+    drawn = np.sort(np.random.default_rng(0).choice(len(data), size=300, replace=False))
+    obs = data.observations[drawn].astype(np.float32)
+    actions = np.clip(0.3 * obs[:, :act_dim], -1, 1)
+    constraint = DatasetConstraint(data, action_space=env.action_space)
+    keys = constraint.keys(obs, actions).astype(np.float64)
+    data_keys = constraint.dataset_keys.astype(np.float64)
+    distance = np.sqrt(((keys[:, None, :] - data_keys[None]) ** 2).sum(-1)).min(axis=1)
+    assert 0.0 < float((distance > constraint.epsilon).mean()) < 1.0  # the check can tell a wrong rate
+    assert measured["ood_rate"] == pytest.approx(float((distance > constraint.epsilon).mean()))
+    assert measured["ood_rate_visited"] == pytest.approx(float((distance[:7] > constraint.epsilon).mean()))
+    assert measured["mean_distance"] == pytest.approx(float(distance.mean()), rel=1e-5)
+    assert measured["step"] == 40 and measured["states"] == 300 and measured["visited_pairs"] == 7
+    assert measured["episodes"] == 2 and measured["epsilon"] == pytest.approx(constraint.epsilon)
+    with pytest.raises(RuntimeError, match="no d3rlpy here"):
+        measure_peer_support(run, "td3_plus_bc", toy_car.ENV_ID, data, toycar_file, fake_peer_python(tmp_path, act_dim, True))
+
+
+def test_the_peer_runner_asks_for_what_each_mode_needs():
+    """peers.py: training or timing needs --steps; --policy-pairs needs --run and --out."""
+    with pytest.raises(SystemExit):
+        peers.main(["--algo", "td3_plus_bc", "--dataset", "d.hdf5", "--env", "Hopper-v5"])
+    with pytest.raises(SystemExit):
+        peers.main(["--algo", "td3_plus_bc", "--dataset", "d.hdf5", "--env", "Hopper-v5", "--policy-pairs", "s.npz"])
 
 
 def test_the_report_lists_the_cells_short_of_seeds_with_why():

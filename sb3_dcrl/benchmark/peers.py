@@ -457,6 +457,70 @@ def train_peer(
     return {"algo": algo, "steps": steps, "train_seconds": train_seconds, "resumed_at": done, "d3rlpy": d3rlpy.__version__}
 
 
+def load_trained_peer(algo: str, dataset: str | Path, env_id: str, run_dir: str | Path, device: str = "cpu:0") -> Any:
+    """The d3rlpy model of a run folder's last checkpoint, its observation scaler fitted on the dataset as the
+    run's training did (the scaler is not in d3rlpy's saved model).
+
+    :raises FileNotFoundError: when the folder has no checkpoint
+    """
+    from d3rlpy.algos.utility import build_scalers_with_transition_picker
+
+    checkpoint = read_checkpoint(run_dir)
+    if checkpoint is None:
+        raise FileNotFoundError(f"{run_dir} has no checkpoint of a trained peer.")
+    data = load_mdp_dataset(dataset)
+    model = make_peer(algo, env_id, int(checkpoint["step"]), device)
+    build_scalers_with_transition_picker(model, data)
+    model.build_with_dataset(data)
+    model.load_model(str(checkpoint["prefix"]) + ".d3rlpy.pt")
+    return model, checkpoint
+
+
+def policy_pairs(
+    algo: str,
+    dataset: str | Path,
+    env_id: str,
+    run_dir: str | Path,
+    states_file: str | Path,
+    episodes: int,
+    seed: int,
+    out_file: str | Path,
+) -> None:
+    """The pairs a finished peer's policy makes, for the grid's out-of-distribution rates
+    (``sb3_dcrl.benchmark.scores.support``, which computes the exact distances in the package's Python).
+
+    Writes ``out_file`` (``.npz``): ``actions``, the policy's actions at the ``observations`` of ``states_file``;
+    ``visited_observations`` and ``visited_actions``, the pairs of ``episodes`` episodes of the policy, reset with
+    seeds ``seed``, ``seed + 1``, ...; and ``step``, the checkpoint's.
+    """
+    import gymnasium as gym
+    import torch
+
+    torch.set_num_threads(1)
+    model, checkpoint = load_trained_peer(algo, dataset, env_id, run_dir)
+    with np.load(states_file) as stored:
+        states = np.asarray(stored["observations"], dtype=np.float32)
+    actions = np.concatenate([model.predict(chunk) for chunk in np.array_split(states, max(1, len(states) // 1024))])
+    env = gym.make(env_id)
+    visited_observations, visited_actions = [], []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        while True:
+            action = model.predict(np.asarray(obs, dtype=np.float32)[None])[0]
+            visited_observations.append(obs)
+            visited_actions.append(action)
+            obs, _reward, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+    np.savez(
+        out_file,
+        actions=actions,
+        visited_observations=np.asarray(visited_observations, dtype=np.float32),
+        visited_actions=np.asarray(visited_actions, dtype=np.float32),
+        step=int(checkpoint["step"]),
+    )
+
+
 def rss_mib(field: str = "VmRSS") -> float:
     """Resident memory of this process (``VmRSS``) or its peak (``VmHWM``), MiB (Linux; NaN elsewhere).
 
@@ -520,7 +584,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--dataset", required=True, help="D4RL-layout HDF5 file")
     parser.add_argument("--env", required=True, help="Gymnasium id for evaluation")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--steps", type=int, required=True, help="training steps (timed steps per round with --throughput)")
+    parser.add_argument("--steps", type=int, default=None, help="training steps (timed steps per round with --throughput)")
     parser.add_argument("--throughput", action="store_true", help="time gradient steps instead of training a run")
     parser.add_argument("--warmup", type=int, default=500, help="--throughput: steps before timing")
     parser.add_argument("--rounds", type=int, default=3, help="--throughput: timed rounds")
@@ -529,7 +593,23 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--device", default="cpu:0")
     parser.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints (default --eval-every)")
     parser.add_argument("--out", default=None, help="run folder (evaluations.jsonl; the summary goes to stdout)")
+    parser.add_argument(
+        "--policy-pairs",
+        default=None,
+        metavar="STATES_NPZ",
+        help="no training: the actions of the trained run in --run at these observations, and --episodes episodes' "
+        "pairs, written to --out (.npz; policy_pairs)",
+    )
+    parser.add_argument("--run", default=None, help="--policy-pairs: the finished run folder")
+    parser.add_argument("--episodes", type=int, default=20, help="--policy-pairs: episodes of visited pairs")
     args = parser.parse_args(argv)
+    if args.policy_pairs is not None:
+        if args.run is None or args.out is None:
+            parser.error("--policy-pairs needs --run and --out")
+        policy_pairs(args.algo, args.dataset, args.env, args.run, args.policy_pairs, args.episodes, args.seed, args.out)
+        return
+    if args.steps is None:
+        parser.error("--steps is required to train a run or to time one")
     if args.throughput:
         print("RESULT " + json.dumps(time_updates(args.algo, args.dataset, args.env, args.warmup, args.steps, args.rounds)))
         return

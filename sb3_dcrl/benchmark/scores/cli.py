@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -42,7 +43,8 @@ def cli(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--support",
         action="store_true",
-        help="first measure the end-of-training OOD rate of finished in-package runs that lack it (scores.support)",
+        help="first measure the end-of-training OOD rate of finished runs that lack it (scores.support; the d3rlpy "
+        "runs with --peer-python, where their last checkpoint is still in --out)",
     )
     parser.add_argument(
         "--archive",
@@ -66,8 +68,6 @@ def cli(argv: Sequence[str] | None = None) -> None:
     out = args.out or Path("runs") / f"scores-{config.name}"
     failures: list[str] = []
     if args.status:
-        import os
-
         from sb3_dcrl.benchmark.scores.status import grid_status, status_markdown
 
         sync_with_archive(out, args.archive)  # as --report-only: a run put back is a finished run
@@ -77,7 +77,8 @@ def cli(argv: Sequence[str] | None = None) -> None:
     if args.support:
         # The archive first: a put-back run comes with its measurement (it has no checkpoint to measure).
         sync_with_archive(out, args.archive)
-        print(f"[scores] measured the OOD rate of {measure_missing_support(config, out)} finished run(s)")
+        peer_python = args.peer_python or os.environ.get(PEER_PYTHON_ENV) or None
+        print(f"[scores] measured the OOD rate of {measure_missing_support(config, out, peer_python)} finished run(s)")
     if args.report_only:
         sync_with_archive(out, args.archive)  # (run_scores synchronises by itself)
         results = collect_results(out, config)

@@ -336,28 +336,37 @@ def run_cell(config: ScoresConfig, cell: Cell, peer_python: str | None, bar: Any
                 **summary,
             },
         )
-        if is_in_package(algo, config):
-            measure_finished_run(config, cell)
+        measure_finished_run(config, cell, peer_python)
         return "done"
     finally:
         release_run(folder)
 
 
-def measure_finished_run(config: ScoresConfig, cell: Cell) -> dict[str, Any] | None:
-    """The end-of-training out-of-distribution rates of a finished in-package run, stored in its folder
-    (:mod:`sb3_dcrl.benchmark.scores.support`); a failure is printed and leaves the run as it is."""
-    from sb3_dcrl.benchmark.scores.support import write_support
+def measure_finished_run(config: ScoresConfig, cell: Cell, peer_python: str | None = None) -> dict[str, Any] | None:
+    """The end-of-training out-of-distribution rates of a finished run, stored in its folder
+    (:mod:`sb3_dcrl.benchmark.scores.support`; a d3rlpy run through ``peer_python``, none without it); a failure
+    is printed and leaves the run as it is."""
+    from sb3_dcrl.benchmark.scores.support import measure_peer_support, measure_support, write_support
 
+    info = cell.info
     try:
-        class_name = algorithm_spec(cell.algo, config)["class"]
-        return write_support(cell.folder, class_name, cell.info.env_id, _load(cell.info.spec))
+        if is_in_package(cell.algo, config):
+            class_name = algorithm_spec(cell.algo, config)["class"]
+            support = measure_support(cell.folder, class_name, info.env_id, _load(info.spec))
+        elif peer_python is not None and info.hdf5 is not None:
+            support = measure_peer_support(cell.folder, cell.algo, info.env_id, _load(info.spec), info.hdf5, peer_python)
+        else:
+            return None
+        return write_support(cell.folder, support)
     except Exception as error:  # the run itself is finished and reported either way
-        print(f"[scores] could not measure the OOD rate of {cell.info.label} {cell.algo} seed {cell.seed}: {error}")
+        print(f"[scores] could not measure the OOD rate of {info.label} {cell.algo} seed {cell.seed}: {error}")
         return None
 
 
-def measure_missing_support(config: ScoresConfig, out: str | Path) -> int:
-    """Measure every finished in-package run of ``config`` in ``out`` that has no measurement yet; returns how many."""
+def measure_missing_support(config: ScoresConfig, out: str | Path, peer_python: str | None = None) -> int:
+    """Measure every finished run of ``config`` in ``out`` that has no measurement yet; returns how many. The
+    d3rlpy runs are measured only with ``peer_python``, and only where their last checkpoint is still in ``out``
+    (a run put back from the archive has none)."""
     from sb3_dcrl.benchmark.scores.support import read_support
 
     measured = 0
@@ -365,13 +374,13 @@ def measure_missing_support(config: ScoresConfig, out: str | Path) -> int:
         info = None
         for seed in config.seeds:
             for algo in config.algorithms:
-                if not is_in_package(algo, config):
-                    continue
                 folder = run_dir(out, config, dataset_label(spec), algo, seed)
                 if read_support(folder) is not None or peers.read_result(folder) is None:
                     continue
+                if not is_in_package(algo, config) and (peer_python is None or peers.read_checkpoint(folder) is None):
+                    continue
                 info = info or dataset_info(config, spec)
-                measured += measure_finished_run(config, Cell(info, algo, seed, folder)) is not None
+                measured += measure_finished_run(config, Cell(info, algo, seed, folder), peer_python) is not None
     return measured
 
 

@@ -228,7 +228,7 @@ def ood_section(config: ScoresConfig, rows: Sequence[dict[str, Any]]) -> list[st
         "Out-of-distribution rate at the end of training, at dataset states / at the states the policy visits in "
         f"{SUPPORT_EPISODES} episodes: the share of pairs `(s, pi(s))` farther than epsilon from every dataset key "
         "(exact), with one constraint of the package defaults for every algorithm (mean ± std over the measured "
-        "seeds; the d3rlpy peers are not measured):",
+        "seeds; a d3rlpy run is measured where its last checkpoint was kept, `scores --support --peer-python`):",
         "",
         markdown_table(config, rows, column="ood"),
         "",

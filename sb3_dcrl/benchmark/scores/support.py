@@ -10,12 +10,17 @@ ablation and BC are judged on one scale. Two rates, each the share of pairs with
 - ``ood_rate_visited``: at the states the deterministic policy visits in a few evaluation episodes, which
   includes the states it reaches by leaving the data.
 
-The d3rlpy peers' models live in another Python and are not measured here.
+The d3rlpy peers' models live in another Python: :func:`measure_peer_support` has the peer Python act
+(``peers.py --policy-pairs``) at the same states and in the same episodes, and measures its pairs here, with
+the same constraint. It needs the run's last checkpoint, which only the machine that trained it holds.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +60,6 @@ def measure_support(
     import gymnasium as gym
 
     from sb3_dcrl.benchmark.scores.store import load_in_package
-    from sb3_dcrl.common.constraint import DatasetConstraint
     from sb3_dcrl.datasets.collect import rollout
 
     checkpoint = peers.read_checkpoint(folder)
@@ -63,34 +67,106 @@ def measure_support(
         raise FileNotFoundError(f"{folder} has no checkpoint to measure.")
     env = gym.make(env_id)
     model = load_in_package(class_name, checkpoint["prefix"], env, data)
-    constraint = DatasetConstraint(data, action_space=env.action_space)  # type: ignore[arg-type]
 
     def act(obs: np.ndarray) -> np.ndarray:
         return np.asarray(model.predict(obs, deterministic=True)[0], dtype=np.float32).reshape(len(obs), -1)
 
-    rng = np.random.default_rng(seed)
-    drawn = np.sort(rng.choice(len(data), size=min(states, len(data)), replace=False))
-    obs = data.observations[drawn]
-    distance = constraint.distance(obs, act(obs))
+    obs = data.observations[drawn_states(data, states, seed)]
     # The pairs the policy visits: each episode reset with its own seed, the actions it took.
     run = rollout(env, lambda obs, _episodes: act(obs), n_episodes=episodes, reset_seed=lambda _slot, i: seed + i)
-    visited_distance = constraint.distance(run.observations, run.actions)
+    visited = (run.observations, run.actions)
+    return support_rates(data, env.action_space, checkpoint["step"], (obs, act(obs)), visited, episodes)
+
+
+def drawn_states(data: Any, states: int = SUPPORT_STATES, seed: int = 0) -> np.ndarray:
+    """The sorted indices of the dataset states that ``ood_rate`` is measured at (seeded, without replacement)."""
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(len(data), size=min(states, len(data)), replace=False))
+
+
+def support_rates(
+    data: Any,
+    action_space: Any,
+    step: int,
+    at_states: tuple[np.ndarray, np.ndarray],
+    visited: tuple[np.ndarray, np.ndarray],
+    episodes: int,
+) -> dict[str, Any]:
+    """The measurement of :func:`measure_support` from a policy's pairs: ``(observations, actions)`` at the drawn
+    dataset states and at the states of its ``episodes`` episodes, with one constraint of the package defaults."""
+    from sb3_dcrl.common.constraint import DatasetConstraint
+
+    constraint = DatasetConstraint(data, action_space=action_space)
+    distance = constraint.distance(*at_states)
+    visited_distance = constraint.distance(*visited)
     return {
-        "step": checkpoint["step"],
+        "step": int(step),
         "epsilon": constraint.epsilon,
         "ood_rate": float((distance > constraint.epsilon).mean()),
         "mean_distance": float(distance.mean()),
-        "states": len(drawn),
+        "states": len(at_states[0]),
         "ood_rate_visited": float((visited_distance > constraint.epsilon).mean()),
         "mean_distance_visited": float(visited_distance.mean()),
-        "visited_pairs": len(run.observations),
+        "visited_pairs": len(visited[0]),
         "episodes": episodes,
     }
 
 
-def write_support(folder: str | Path, class_name: str, env_id: str, data: Any) -> dict[str, Any]:
-    """Measure a run folder (:func:`measure_support`) and store the result in its :data:`SUPPORT_FILE`."""
-    support = measure_support(folder, class_name, env_id, data)
+def measure_peer_support(
+    folder: str | Path,
+    algo: str,
+    env_id: str,
+    data: Any,
+    hdf5: str | Path,
+    peer_python: str,
+    states: int = SUPPORT_STATES,
+    episodes: int = SUPPORT_EPISODES,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """:func:`measure_support` for a finished d3rlpy run: the peer Python plays its policy (``peers.py
+    --policy-pairs``), and the distances are computed here, on the same scale as the in-package runs'.
+
+    :param folder: the peer's run folder, with its last checkpoint
+    :param algo: the peer's name (``peers.PEER_ALGORITHMS``)
+    :param env_id: the environment of the evaluation episodes
+    :param data: the run's dataset (an ``OfflineDataset``)
+    :param hdf5: the same dataset's HDF5 file, which the peer reads
+    :param peer_python: the Python with d3rlpy
+    :param states: dataset states drawn for ``ood_rate``
+    :param episodes: evaluation episodes for ``ood_rate_visited``
+    :param seed: seed of the state sample and of the episodes' resets
+    :raises FileNotFoundError: when the folder has no checkpoint
+    :raises RuntimeError: when the peer Python fails (its error output is in the message)
+    """
+    import gymnasium as gym
+
+    if peers.read_checkpoint(folder) is None:
+        raise FileNotFoundError(f"{folder} has no checkpoint to measure.")
+    obs = np.asarray(data.observations[drawn_states(data, states, seed)], dtype=np.float32)
+    with tempfile.TemporaryDirectory() as scratch:
+        states_file, pairs_file = Path(scratch) / "states.npz", Path(scratch) / "pairs.npz"
+        np.savez(states_file, observations=obs)
+        command = [
+            peer_python,
+            str(Path(peers.__file__).resolve()),
+            *("--algo", algo, "--dataset", str(hdf5), "--env", env_id, "--seed", str(seed)),
+            *("--policy-pairs", str(states_file), "--run", str(folder), "--episodes", str(episodes)),
+            *("--out", str(pairs_file)),
+        ]
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+        done = subprocess.run(command, capture_output=True, text=True, env=env)
+        if done.returncode != 0:
+            raise RuntimeError(f"the peer Python failed (exit {done.returncode}): {done.stderr.strip()[-2000:]}")
+        with np.load(pairs_file) as pairs:
+            at_states = (obs, pairs["actions"])
+            visited = (pairs["visited_observations"], pairs["visited_actions"])
+            step = int(pairs["step"])
+    return support_rates(data, gym.make(env_id).action_space, step, at_states, visited, episodes)
+
+
+def write_support(folder: str | Path, support: dict[str, Any]) -> dict[str, Any]:
+    """Store a run folder's measurement (:func:`measure_support`, :func:`measure_peer_support`) in its
+    :data:`SUPPORT_FILE`; returns it."""
     peers.write_atomically(Path(folder) / SUPPORT_FILE, json.dumps(support, indent=1))
     return support
 
