@@ -291,7 +291,7 @@ def constructor_arguments(algo_class: type) -> set[str]:
     for klass in algo_class.__mro__:
         if "__init__" not in vars(klass):
             continue
-        parameters = inspect.signature(klass.__init__).parameters
+        parameters = inspect.signature(vars(klass)["__init__"]).parameters
         names |= {name for name, p in parameters.items() if p.kind is not inspect.Parameter.VAR_KEYWORD}
         if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
             break
