@@ -457,6 +457,18 @@ def train_peer(
     return {"algo": algo, "steps": steps, "train_seconds": train_seconds, "resumed_at": done, "d3rlpy": d3rlpy.__version__}
 
 
+def runner_command(peer_python: str, algo: str, dataset: str | Path, env_id: str, seed: int) -> list[str]:
+    """The start of the command line that runs this file in the peer Python for one run of ``algo`` (the caller
+    adds what the run does: train it, or ``--policy-pairs``)."""
+    resolved = str(Path(__file__).resolve())
+    return [peer_python, resolved, "--algo", algo, "--dataset", str(dataset), "--env", env_id, "--seed", str(seed)]
+
+
+def runner_environment() -> dict[str, str]:
+    """The environment of a peer process: one torch thread, and no warnings (d3rlpy's and gym's flood its log)."""
+    return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+
+
 def load_trained_peer(algo: str, dataset: str | Path, env_id: str, run_dir: str | Path, device: str = "cpu:0") -> Any:
     """The d3rlpy model of a run folder's last checkpoint, its observation scaler fitted on the dataset as the
     run's training did (the scaler is not in d3rlpy's saved model).

@@ -118,7 +118,7 @@ def actor_dff_term(
     """
     if margin and not hinge:
         raise ValueError(f"a margin needs the hinged term, got margin={margin} without hinge.")
-    term = (th.relu(f_max + margin if margin else f_max) if hinge else f_max).mean()
+    term = (th.relu(f_max + margin) if hinge else f_max).mean()
     if normalize_floor is not None:
         term = term / f_max.abs().mean().detach().clamp(min=normalize_floor)
     return term

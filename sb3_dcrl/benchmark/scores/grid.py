@@ -171,14 +171,12 @@ def train_peer(
     assert info.hdf5 is not None
     folder.mkdir(parents=True, exist_ok=True)
     command = [
-        peer_python,
-        str(Path(peers.__file__).resolve()),
-        *("--algo", algo, "--dataset", str(info.hdf5), "--env", info.env_id, "--seed", str(seed)),
+        *peers.runner_command(peer_python, algo, info.hdf5, info.env_id, seed),
         *("--steps", str(config.steps), "--eval-every", str(config.eval_every)),
         *("--eval-episodes", str(config.eval_episodes), "--out", str(folder)),
         *("--checkpoint-every", str(config.checkpoint_every or config.eval_every)),
     ]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+    env = peers.runner_environment()
     summary: dict[str, Any] = {}
     checkpoint = peers.read_checkpoint(folder)
     if checkpoint is not None and checkpoint["evaluations"]:

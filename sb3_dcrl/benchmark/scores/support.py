@@ -18,7 +18,6 @@ the same constraint. It needs the run's last checkpoint, which only the machine 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import tempfile
 from pathlib import Path
@@ -147,14 +146,11 @@ def measure_peer_support(
         states_file, pairs_file = Path(scratch) / "states.npz", Path(scratch) / "pairs.npz"
         np.savez(states_file, observations=obs)
         command = [
-            peer_python,
-            str(Path(peers.__file__).resolve()),
-            *("--algo", algo, "--dataset", str(hdf5), "--env", env_id, "--seed", str(seed)),
+            *peers.runner_command(peer_python, algo, hdf5, env_id, seed),
             *("--policy-pairs", str(states_file), "--run", str(folder), "--episodes", str(episodes)),
             *("--out", str(pairs_file)),
         ]
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
-        done = subprocess.run(command, capture_output=True, text=True, env=env)
+        done = subprocess.run(command, capture_output=True, text=True, env=peers.runner_environment())
         if done.returncode != 0:
             raise RuntimeError(f"the peer Python failed (exit {done.returncode}): {done.stderr.strip()[-2000:]}")
         with np.load(pairs_file) as pairs:
