@@ -100,3 +100,18 @@ def test_the_command_line_prints_the_status_and_trains_nothing(toycar_file, tmp_
     spec.write_text(json.dumps({**config_for(toycar_file).__dict__, "name": "status"}))
     bs.cli(["--config", str(spec), "--out", str(tmp_path / "out"), "--status"])
     assert "1 cells, 1 not started." in capsys.readouterr().out
+
+
+def test_a_dataset_without_a_finished_run_of_the_algorithm_takes_its_rate_from_the_others_and_says_so(toycar_file, tmp_path):
+    other_file = tmp_path / "toycar-other.npz"
+    save_npz(toy_car.generate_dataset(500, positive_fraction=0.5, seed=1), other_file)
+    (finished,) = bs.run_scores(config_for(toycar_file), tmp_path / "out", progress=False)
+    config = config_for(toycar_file, datasets=[str(toycar_file), str(other_file)])
+    config.envs[str(other_file)] = toy_car.ENV_ID
+    same, other = status.grid_status(config, tmp_path / "out")
+    assert (same.state, same.rate_elsewhere) == ("finished", False)
+    assert other.state == "not started" and other.rate_elsewhere
+    assert other.seconds_left == pytest.approx(20 / finished["steps_per_second"])
+    assert "| toycar-other | BC | 0 | not started | 0 | 0.0 h (other datasets' rate) |" in status.status_markdown(
+        config, [same, other]
+    )

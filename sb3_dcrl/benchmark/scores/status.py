@@ -48,6 +48,8 @@ class CellStatus:
     :param note: what else to know: the pid that runs it, why it is skipped, a restart under new settings
     :param seconds_left: training seconds still to run (one process), from the rate of the grid's finished runs
         of the same algorithm (``None`` where none has finished)
+    :param rate_elsewhere: ``seconds_left`` comes from the algorithm's runs on other datasets only, whose key
+        size and number of transitions may give another rate
     """
 
     dataset: str
@@ -58,6 +60,7 @@ class CellStatus:
     score: float | None = None
     note: str = ""
     seconds_left: float | None = None
+    rate_elsewhere: bool = False
 
 
 def training_rates(results: Sequence[dict]) -> tuple[dict[tuple[str, str], float], dict[str, float]]:
@@ -140,7 +143,9 @@ def grid_status(config: ScoresConfig, out: str | Path, peer_python: str | None =
                 reason = config.not_run.get(algo, {})
                 if cell.state == "not started" and (info.label in reason or "*" in reason):
                     cell.note = reason.get(info.label, reason.get("*", ""))
-                rate = rate_of_cell.get((info.label, algo), rate_of_algo.get(algo))
+                rate = rate_of_cell.get((info.label, algo))
+                if rate is None and rate_of_algo.get(algo):
+                    rate, cell.rate_elsewhere = rate_of_algo[algo], True
                 if rate:
                     cell.seconds_left = (config.steps - cell.step) / rate
                 cells.append(cell)
@@ -168,6 +173,8 @@ def status_markdown(config: ScoresConfig, cells: Sequence[CellStatus]) -> str:
         ]
         for c in to_run:
             left = "unknown" if c.seconds_left is None else _hours(c.seconds_left)
+            if c.rate_elsewhere:
+                left += " (other datasets' rate)"
             label = algorithm_label(c.algo, config)
             lines.append(f"| {c.dataset} | {label} | {c.seed} | {c.state} | {c.step:,} | {left} | {c.note} |")
     skipped: dict[tuple[str, str], list[CellStatus]] = {}
@@ -186,8 +193,8 @@ def status_markdown(config: ScoresConfig, cells: Sequence[CellStatus]) -> str:
         lines += [
             "",
             f"Training left: about {_hours(math.fsum(known))} for {len(known)} cell(s), one process at a time, at the "
-            "median rate of the grid's finished runs of the same algorithm and dataset (else of the algorithm), "
-            "evaluations excluded"
+            "median rate of the grid's finished runs of the same algorithm and dataset (else of the algorithm on "
+            "the other datasets, marked, which may run at another rate), evaluations excluded"
             + (f"; {unknown} cell(s) of algorithms with no finished run are not counted." if unknown else "."),
         ]
     elif unknown:
