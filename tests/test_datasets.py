@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import gymnasium as gym
@@ -178,6 +179,35 @@ def test_d4rl_layout_derivation_can_be_forbidden(tmp_path):
     _write_d4rl_file(tmp_path / "d.hdf5", arrays)
     with pytest.raises(DatasetError, match="next_observations"):
         load_hdf5(tmp_path / "d.hdf5", derive_next_observations=False)
+
+
+def test_a_dictionary_of_arrays_loads_like_its_d4rl_file(tmp_path):
+    # d4rl.qlearning_dataset(env) gives next_observations; env.get_dataset() gives timeouts and no next state.
+    full = {**_toy_dataset().to_dict(), "infos/qpos": np.zeros((1, 1))}  # extra keys are ignored
+    data = load_dataset(full)
+    for key, value in _toy_dataset().to_dict().items():
+        np.testing.assert_array_equal(getattr(data, key), value, err_msg=key)
+    raw = {key: value for key, value in _toy_dataset().to_dict().items() if key != "next_observations"}
+    _write_d4rl_file(tmp_path / "raw.hdf5", raw)
+    from_file, from_dict = load_hdf5(tmp_path / "raw.hdf5"), load_dataset(raw)
+    for key in from_file.to_dict():
+        np.testing.assert_array_equal(getattr(from_dict, key), getattr(from_file, key), err_msg=key)
+    with pytest.raises(DatasetError, match="forbids deriving"):
+        load_dataset(raw, derive_next_observations=False)
+    with pytest.raises(DatasetError, match=r"lacks the required key\(s\) \['rewards'\]"):
+        load_dataset({key: value for key, value in raw.items() if key != "rewards"})
+    with pytest.raises(DatasetError, match="Length mismatch in the dictionary: 'actions'"):
+        load_dataset({**raw, "actions": raw["actions"][:-1]})
+    with pytest.raises(TypeError, match="a dictionary of arrays"):
+        load_dataset(3)
+
+
+def test_the_dictionary_example_of_the_docs_runs():
+    text = (Path(__file__).parents[1] / "docs" / "datasets.md").read_text()
+    (block,) = [
+        b for b in re.findall(r"^```python\n(.*?)^```", text, flags=re.M | re.S) if "load_dataset(arrays)" in b and "rng" in b
+    ]
+    exec(compile(block, "docs/datasets.md", "exec"), {})  # its own asserts check the result
 
 
 def test_d4rl_layout_drops_the_last_step_even_when_terminal(tmp_path):

@@ -129,6 +129,13 @@ def test_dataset_from_a_path_and_unknown_path(tmp_path, pendulum_data, pendulum_
         DCRL_DFG("MlpPolicy", pendulum_env, dataset="no-such-dataset")
 
 
+def test_dataset_from_a_dictionary_of_d4rl_arrays(pendulum_data, pendulum_env) -> None:
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data.to_dict(), **SMALL)
+    np.testing.assert_array_equal(model.dataset.actions, pendulum_data.actions)
+    model.learn(5)
+    assert model.num_timesteps == 5
+
+
 def test_bad_input_gets_a_clear_error(pendulum_data, pendulum_env) -> None:
     with pytest.raises(ValueError, match="needs dataset="):
         DCRL_DFG("MlpPolicy", pendulum_env)

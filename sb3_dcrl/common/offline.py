@@ -17,6 +17,7 @@ import pathlib
 import sys
 import time
 from collections import defaultdict
+from collections.abc import Mapping
 from typing import Any, TypeVar
 
 import numpy as np
@@ -34,7 +35,7 @@ from sb3_dcrl.datasets.registry import load_dataset
 
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
 
-DatasetSpec = OfflineDataset | str
+DatasetSpec = OfflineDataset | Mapping[str, Any] | str
 
 
 class OfflineAlgorithm(OffPolicyAlgorithm):
@@ -44,7 +45,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
 
     :param policy: the policy model to use
     :param env: the environment, used for its spaces and for evaluation only (never stepped by ``learn``)
-    :param dataset: an :class:`OfflineDataset`, a path or a registered dataset name; may be ``None``
+    :param dataset: an :class:`OfflineDataset`, a dictionary of arrays with D4RL's key names, a path or a
+        registered dataset name; may be ``None``
         only for a model that is loaded to predict (attach one later with :meth:`set_dataset`)
     :param learning_rate: learning rate (or schedule) of every optimiser
     :param batch_size: minibatch size of each gradient step

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -45,28 +46,53 @@ def load_hdf5(path: str | os.PathLike, derive_next_observations: bool | None = N
             missing = [key for key in ("observations", "actions", "rewards", "terminals") if key not in f]
             if missing:
                 raise DatasetError(f"HDF5 file '{path}' lacks the required key(s) {missing} (D4RL layout expected).")
-            arrays = {key: f[key][()] for key in ("observations", "actions", "rewards", "terminals")}
-            n = len(arrays["observations"])
-            arrays["timeouts"] = f["timeouts"][()] if "timeouts" in f else np.zeros(n, dtype=bool)
-            has_next = "next_observations" in f
-            if has_next:
-                arrays["next_observations"] = f["next_observations"][()]
+            arrays = {key: f[key][()] for key in FIELDS if key in f}
             metadata = _read_hdf5_metadata(f)
     except (OSError, KeyError, json.JSONDecodeError) as exc:
         # h5py's messages name neither the file nor the likely cause.
         raise _unreadable(path, "HDF5", exc) from exc
+    metadata.setdefault("source", str(path))
+    return from_arrays(arrays, derive_next_observations, metadata, where=f"HDF5 file '{path}'")
+
+
+def from_arrays(
+    arrays: Mapping[str, Any],
+    derive_next_observations: bool | None = None,
+    metadata: dict[str, Any] | None = None,
+    where: str = "the dictionary",
+) -> OfflineDataset:
+    """A dataset from a dictionary of arrays with D4RL's key names, as ``d4rl.qlearning_dataset(env)``
+    (with ``next_observations``) or ``env.get_dataset()`` (without; ``timeouts`` given) return it.
+
+    Required keys: ``observations``, ``actions``, ``rewards``, ``terminals``; optional: ``timeouts``
+    (all ``False`` when absent) and ``next_observations``, derived as :func:`load_hdf5` does when
+    absent. Other keys (``infos/...``, ``metadata/...``) are ignored.
+
+    :param arrays: the arrays
+    :param derive_next_observations: force (``True``) or forbid (``False``) the derivation;
+        by default derive only when the key is missing
+    :param metadata: the dataset's metadata (``env_id``, reference scores, ...)
+    :param where: how error messages name the arrays
+    :raises DatasetError: a required key is missing, or the lengths differ
+    """
+    subject = where[:1].upper() + where[1:]
+    missing = [key for key in ("observations", "actions", "rewards", "terminals") if key not in arrays]
+    if missing:
+        raise DatasetError(f"{subject} lacks the required key(s) {missing} (D4RL's key names expected).")
+    picked = {key: np.asarray(arrays[key]) for key in FIELDS if key in arrays}
+    n = len(picked["observations"])
+    picked.setdefault("timeouts", np.zeros(n, dtype=bool))
     for key in ("actions", "rewards", "terminals", "timeouts"):
-        if len(arrays[key]) != n:
-            raise DatasetError(f"Length mismatch in '{path}': '{key}' has {len(arrays[key])} entries, 'observations' {n}.")
-    derive = (not has_next) if derive_next_observations is None else derive_next_observations
-    if derive:
-        arrays = _derive_next_observations(arrays)
+        if len(picked[key]) != n:
+            raise DatasetError(f"Length mismatch in {where}: '{key}' has {len(picked[key])} entries, 'observations' {n}.")
+    has_next = "next_observations" in picked
+    if (not has_next) if derive_next_observations is None else derive_next_observations:
+        picked = _derive_next_observations(picked)
     elif not has_next:
         raise DatasetError(
-            f"HDF5 file '{path}' lacks the key 'next_observations' and derive_next_observations=False forbids deriving it."
+            f"{subject} lacks the key 'next_observations' and derive_next_observations=False forbids deriving it."
         )
-    metadata.setdefault("source", str(path))
-    return OfflineDataset(**arrays, metadata=metadata)
+    return OfflineDataset(**picked, metadata=dict(metadata or {}))
 
 
 def _derive_next_observations(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

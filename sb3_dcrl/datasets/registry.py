@@ -12,12 +12,12 @@ command that creates it. Modules register their names when imported: the locomot
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sb3_dcrl.datasets.loaders import FILE_SUFFIXES, HDF5_SUFFIXES, load_hdf5, load_npz
+from sb3_dcrl.datasets.loaders import FILE_SUFFIXES, HDF5_SUFFIXES, from_arrays, load_hdf5, load_npz
 from sb3_dcrl.datasets.offline import OfflineDataset
 
 DATA_DIR_ENV = "SB3_DCRL_DATA"
@@ -137,19 +137,26 @@ def load_file(path: str | os.PathLike, **kwargs: Any) -> OfflineDataset:
     return load_hdf5(path, **kwargs) if path.suffix.lower() in HDF5_SUFFIXES else load_npz(path)
 
 
-def load_dataset(spec: OfflineDataset | str | os.PathLike, **kwargs: Any) -> OfflineDataset:
-    """Load a dataset from an :class:`OfflineDataset`, a file path, ``"minari:<id>"`` or a registered name.
+def load_dataset(spec: OfflineDataset | Mapping[str, Any] | str | os.PathLike, **kwargs: Any) -> OfflineDataset:
+    """Load a dataset from an :class:`OfflineDataset`, a dictionary of arrays, a file path, ``"minari:<id>"``
+    or a registered name.
 
-    :param spec: what to load: an :class:`OfflineDataset` is returned as is; a path ending in
-        ``.hdf5``, ``.h5`` or ``.npz`` is read; ``minari:<id>`` reads a local Minari dataset;
-        anything else is looked up in the registry
-    :param kwargs: passed to the loader (for example ``derive_next_observations`` for HDF5)
+    :param spec: what to load: an :class:`OfflineDataset` is returned as is; a dictionary with D4RL's key
+        names (what ``d4rl.qlearning_dataset(env)`` or ``env.get_dataset()`` returns) is read by
+        :func:`~sb3_dcrl.datasets.loaders.from_arrays`; a path ending in ``.hdf5``, ``.h5`` or ``.npz`` is
+        read; ``minari:<id>`` reads a local Minari dataset; anything else is looked up in the registry
+    :param kwargs: passed to the loader (for example ``derive_next_observations`` for HDF5 or a dictionary)
     :return: the dataset
     """
     if isinstance(spec, OfflineDataset):
         return spec
+    if isinstance(spec, Mapping):
+        return from_arrays(spec, **kwargs)
     if not isinstance(spec, (str, os.PathLike)):
-        raise TypeError(f"Cannot load a dataset from {type(spec).__name__}: pass an OfflineDataset, a path or a name.")
+        raise TypeError(
+            f"Cannot load a dataset from {type(spec).__name__}: pass an OfflineDataset, a dictionary of arrays, "
+            "a path or a name."
+        )
     text = os.fspath(spec)
     if text.startswith("minari:"):
         from sb3_dcrl.datasets.minari_io import load_minari  # minari is an optional dependency

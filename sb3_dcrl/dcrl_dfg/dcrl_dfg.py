@@ -54,7 +54,8 @@ class DCRL_DFG(DFFActorCritic):
 
     :param policy: the policy model (``"MlpPolicy"``)
     :param env: the environment (spaces and evaluation only; ``learn()`` never steps it)
-    :param dataset: an :class:`~sb3_dcrl.datasets.OfflineDataset`, a path or a registered name
+    :param dataset: an :class:`~sb3_dcrl.datasets.OfflineDataset`, a dictionary of arrays with D4RL's key
+        names, a path or a registered name
     :param nn_action_weight: weight of PRDC's ``||pi(s) - a_nn||^2`` term, ``a_nn`` the action of the
         dataset key nearest to ``(s, pi(s))``; it pulls ``pi(s)`` toward the data inside epsilon too, where the
         DFF term does not (0: the DFF alone, the method as first written; measured: docs/dcrl_dfg.md)

@@ -64,7 +64,8 @@ class DCRL_DFI(DFFActorCritic):
 
     :param policy: the policy model (``"MlpPolicy"``)
     :param env: the environment (spaces and evaluation only; ``learn()`` never steps it)
-    :param dataset: an :class:`~sb3_dcrl.datasets.OfflineDataset`, a path or a registered name
+    :param dataset: an :class:`~sb3_dcrl.datasets.OfflineDataset`, a dictionary of arrays with D4RL's key
+        names, a path or a registered name
     :param epsilon2: the wide tolerance; ``None`` uses ``epsilon2_scale * epsilon1``
     :param epsilon2_scale: ``epsilon2 / epsilon1`` when ``epsilon2`` is ``None`` (must be > 1)
     :param lambda2: weight of ``F(2)`` in the slightly-OOD and OOD actor losses
