@@ -469,9 +469,11 @@ def runner_environment() -> dict[str, str]:
     return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
 
 
-def load_trained_peer(algo: str, dataset: str | Path, env_id: str, run_dir: str | Path, device: str = "cpu:0") -> Any:
+def load_trained_peer(
+    algo: str, dataset: str | Path, env_id: str, run_dir: str | Path, device: str = "cpu:0"
+) -> tuple[Any, dict[str, Any]]:
     """The d3rlpy model of a run folder's last checkpoint, its observation scaler fitted on the dataset as the
-    run's training did (the scaler is not in d3rlpy's saved model).
+    run's training did (the scaler is not in d3rlpy's saved model), and the checkpoint's record.
 
     :raises FileNotFoundError: when the folder has no checkpoint
     """
@@ -505,7 +507,6 @@ def policy_pairs(
     ``visited_observations`` and ``visited_actions``, the pairs of ``episodes`` episodes of the policy, reset with
     seeds ``seed``, ``seed + 1``, ...; and ``step``, the checkpoint's.
     """
-    import gymnasium as gym
     import torch
 
     torch.set_num_threads(1)
@@ -513,17 +514,15 @@ def policy_pairs(
     with np.load(states_file) as stored:
         states = np.asarray(stored["observations"], dtype=np.float32)
     actions = np.concatenate([model.predict(chunk) for chunk in np.array_split(states, max(1, len(states) // 1024))])
-    env = gym.make(env_id)
     visited_observations, visited_actions = [], []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed + episode)
-        while True:
-            action = model.predict(np.asarray(obs, dtype=np.float32)[None])[0]
-            visited_observations.append(obs)
-            visited_actions.append(action)
-            obs, _reward, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                break
+
+    def act_and_record(obs: np.ndarray) -> np.ndarray:
+        action = model.predict(obs[None])[0]
+        visited_observations.append(obs)
+        visited_actions.append(action)
+        return action
+
+    evaluate_returns(act_and_record, env_id, episodes, seed)  # the evaluation's episodes; their returns unused
     np.savez(
         out_file,
         actions=actions,

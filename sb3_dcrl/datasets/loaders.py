@@ -43,9 +43,6 @@ def load_hdf5(path: str | os.PathLike, derive_next_observations: bool | None = N
     path = Path(path)
     try:
         with h5py.File(path, "r") as f:
-            missing = [key for key in ("observations", "actions", "rewards", "terminals") if key not in f]
-            if missing:
-                raise DatasetError(f"HDF5 file '{path}' lacks the required key(s) {missing} (D4RL layout expected).")
             arrays = {key: f[key][()] for key in FIELDS if key in f}
             metadata = _read_hdf5_metadata(f)
     except (OSError, KeyError, json.JSONDecodeError) as exc:
