@@ -408,3 +408,39 @@ def test_the_prdc_ablation_without_dff_networks_trains_the_same_actor_and_q(pend
     model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs={"n_feasibility": 0}, **shortcut)
     model.learn(5)
     assert model.nn_timing["next_queries"] == 0 and model.nn_timing["extra_queries"] == 0
+
+
+@pytest.mark.parametrize("reduction", ["sum", "mean"])
+def test_prdc_term_reduces_over_the_action_as_asked(reduction: str) -> None:
+    """The PRDC ablation's recorded actor loss is -(alpha / mean|Q1|) mean Q1 + w * mean_i(r(pi(s_i) - a_nn_i)^2),
+    ``r`` the sum over the action's components or (PRDC's and d3rlpy's ``mse_loss``) their mean; on the toy car's
+    2-d actions the two differ by the factor 2."""
+    env = gym.make("ToyCarTracking-v0")
+    model = DCRL_DFG(
+        "MlpPolicy",
+        env,
+        dataset="toycar-p50",
+        lambda_init=0.0,
+        nn_action_weight=0.7,
+        nn_action_reduction=reduction,
+        policy_kwargs={"net_arch": [32, 32], "n_feasibility": 0},
+        batch_size=64,
+        prefetch=False,
+        seed=0,
+    )
+    model.learn(20)
+    batch = model.batch_distances.next_batch(64)
+    with th.no_grad():
+        actions = model.actor(batch.observations)
+        q1 = model.critic.q1_forward(batch.observations, actions)[:, 0]
+    nn_actions = th.as_tensor(model.replay_buffer.actions[batch.nearest.cpu().numpy(), 0])
+    squared = (actions - nn_actions).pow(2)
+    assert actions.shape[1] == 2 and float(squared.mean()) > 0
+    gap = squared.sum(dim=1) if reduction == "sum" else squared.sum(dim=1) / 2
+    expected = -model.alpha / q1.abs().mean() * q1.mean() + 0.7 * gap.mean()
+    model._train_stats.clear()
+    model._actor_step(batch)
+    assert model._train_stats["train/nn_action_loss"][0] == pytest.approx(gap.mean().item(), rel=1e-5)
+    assert model._train_stats["train/actor_loss"][0] == pytest.approx(expected.item(), rel=1e-5, abs=1e-6)
+    with pytest.raises(ValueError, match="nn_action_reduction"):
+        DCRL_DFG("MlpPolicy", env, dataset="toycar-p50", nn_action_reduction="max")

@@ -7,6 +7,9 @@ minimises
     L_pi = -(alpha / mean|Q1|) * Q1(s, pi(s)) + lambda * mean(relu(max_j F_j(s, pi(s))))
            + nn_action_weight * mean(||pi(s) - a_nn||^2),
 
+the last norm summed over the action's components, or averaged with ``nn_action_reduction="mean"`` (PRDC's
+and d3rlpy's ``mse_loss``),
+
 the DFF term hinged (``dff_hinge=True``: only violations of ``F <= 0`` count; ``False`` drops the relu), with
 ``lambda`` fixed or adapted by dual ascent, ``lambda <- max(0, lambda + eta * mean(max_j F_j))``.
 The last term is PRDC's (Ran et al., 2023, "Policy Regularization with Dataset Constraint for Offline
@@ -59,6 +62,9 @@ class DCRL_DFG(DFFActorCritic):
     :param nn_action_weight: weight of PRDC's ``||pi(s) - a_nn||^2`` term, ``a_nn`` the action of the
         dataset key nearest to ``(s, pi(s))``; it pulls ``pi(s)`` toward the data inside epsilon too, where the
         DFF term does not (0: the DFF alone, the method as first written; measured: docs/dcrl_dfg.md)
+    :param nn_action_reduction: how that term reduces over the action's components: ``"sum"``, the squared
+        norm ``||pi(s) - a_nn||^2`` (docs/design.md), or ``"mean"``, the squared norm over the action dimension,
+        as PRDC's own code and d3rlpy's take it (``mse_loss``): the same pull divided by the action dimension
     :param skip_dominated_next_queries: leave out the exact search of a next-state query whose cost cannot
         change the DFF target (the targets are the same; with ``prefetch`` the decision uses the target
         networks one update earlier). Off by default (measured: docs/benchmarks.md)
@@ -112,6 +118,7 @@ class DCRL_DFG(DFFActorCritic):
     lambda_ood_target = 0.05
     skip_dominated_lower_bound_queries = True  # the same training either way
     dff_lower_bound_freq = 1
+    nn_action_reduction = "sum"
     #: arguments a DCRL_DFG without DFF networks (``policy_kwargs`` ``n_feasibility=0``, lambda 0) never reads: it
     #: trains the same whatever their values (a stored run of the scores grid's PRDC ablation outlives their changes)
     dff_only_arguments: ClassVar[tuple[str, ...]] = (
@@ -152,11 +159,14 @@ class DCRL_DFG(DFFActorCritic):
         dff_lower_bound_freq: int = 1,
         dff_hinge: bool = True,
         dff_hinge_margin: float = 0.0,
+        nn_action_reduction: str = "sum",
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
         if nn_action_weight < 0:
             raise ValueError(f"nn_action_weight must be >= 0, got {nn_action_weight}.")
+        if nn_action_reduction not in ("sum", "mean"):
+            raise ValueError(f"nn_action_reduction must be 'sum' or 'mean', got {nn_action_reduction!r}.")
         if dff_lower_bound_noise < 0 or dff_lower_bound_state_noise < 0 or not 0.0 <= dff_lower_bound_uniform <= 1.0:
             raise ValueError(
                 "dff_lower_bound_noise and dff_lower_bound_state_noise must be >= 0 and dff_lower_bound_uniform in "
@@ -180,6 +190,7 @@ class DCRL_DFG(DFFActorCritic):
                 "dff_hinge_margin needs cost_kind='value': with the binary cost the data's level is the boundary."
             )
         self.nn_action_weight = nn_action_weight
+        self.nn_action_reduction = nn_action_reduction
         self.skip_dominated_next_queries = skip_dominated_next_queries
         self.dff_lower_bound_noise = dff_lower_bound_noise
         self.dff_lower_bound_uniform = dff_lower_bound_uniform
@@ -314,7 +325,8 @@ class DCRL_DFG(DFFActorCritic):
         actor_loss = -q_weight * q1.mean() + self.lambda_ * f_term
         if self.nn_action_weight > 0.0 or self.cost_action_weight > 0.0:
             nn_actions = self.replay_buffer._tensors["actions"][batch.nearest]  # type: ignore[union-attr]
-            nn_gap = (actions - nn_actions).pow(2).sum(dim=1)
+            squared = (actions - nn_actions).pow(2)
+            nn_gap = squared.mean(dim=1) if self.nn_action_reduction == "mean" else squared.sum(dim=1)
         if self.nn_action_weight > 0.0:
             actor_loss = actor_loss + self.nn_action_weight * nn_gap.mean()
             self._record("train/nn_action_loss", nn_gap.mean().item())
