@@ -39,12 +39,17 @@ def _short(frame: str, keep_line: bool = False) -> str:
     return f"{match['name']} ({file}:{match['line']})" if keep_line else f"{match['name']} ({file})"
 
 
+def _outermost(frames: list[str], function: str) -> int | None:
+    """The depth of the outermost frame of ``function`` in a stack, or ``None`` where the stack has none."""
+    return next((depth for depth, frame in enumerate(frames) if frame.startswith(function + " ")), None)
+
+
 def inclusive_shares(stacks: list[tuple[list[str], int]], function: str) -> collections.Counter[str]:
     """Samples per function called under the outermost frame of ``function`` (file and name, every line),
     each sample counted once per function."""
     shares: collections.Counter[str] = collections.Counter()
     for frames, count in stacks:
-        inner = next((depth for depth, frame in enumerate(frames) if frame.startswith(function + " ")), None)
+        inner = _outermost(frames, function)
         if inner is not None:
             for name in {_short(frame) for frame in frames[inner + 1 :]}:
                 shares[name] += count
@@ -55,11 +60,10 @@ def split_under(stacks: list[tuple[list[str], int]], function: str) -> collectio
     """Samples under the outermost frame of ``function``: by its line and the frame it calls there."""
     parts: collections.Counter[tuple[str, str]] = collections.Counter()
     for frames, count in stacks:
-        for depth, frame in enumerate(frames):
-            if frame.startswith(function + " "):
-                callee = _short(frames[depth + 1], keep_line=True) if depth + 1 < len(frames) else "(its own code)"
-                parts[(_short(frame, keep_line=True), callee)] += count
-                break
+        depth = _outermost(frames, function)
+        if depth is not None:
+            callee = _short(frames[depth + 1], keep_line=True) if depth + 1 < len(frames) else "(its own code)"
+            parts[(_short(frames[depth], keep_line=True), callee)] += count
     return parts
 
 
@@ -73,13 +77,14 @@ def main() -> None:
     total = sum(count for _, count in stacks)
     if total == 0:
         raise SystemExit(f"{args.profile} holds no samples.")
-    under = sum(count for frames, count in stacks if any(frame.startswith(args.under + " ") for frame in frames))
+    parts = split_under(stacks, args.under)
+    under = sum(parts.values())
     print(f"{total} samples, {100 * under / total:.1f}% under `{args.under}`\n")
     print(f"| share | function called under `{args.under}` (inclusive) |\n|---:|---|")
     for name, count in inclusive_shares(stacks, args.under).most_common(args.top):
         print(f"| {100 * count / total:.1f}% | `{name}` |")
     print(f"\n| share | line of `{args.under}` | calls |\n|---:|---|---|")
-    for (line, callee), count in split_under(stacks, args.under).most_common(args.top):
+    for (line, callee), count in parts.most_common(args.top):
         print(f"| {100 * count / total:.1f}% | `{line}` | `{callee}` |")
 
 
