@@ -174,6 +174,9 @@ def test_shielded_policy_with_evaluate_policy(model) -> None:
     rng = np.random.default_rng(0)
     noisy = lambda o: rng.uniform(-2.0, 2.0, (len(o), 1)).astype(np.float32)  # noqa: E731
     venv = DummyVecEnv([lambda: gym.make("Pendulum-v1", max_episode_steps=20)] * 2)
+    # Seeded: the dataset's episodes start from reset seeds 0-4, so these starts lie in its support. Unseeded, a
+    # start far from the five recorded trajectories leaves every pair out of support, projected or not (CI saw it).
+    venv.seed(0)
     policy = ShieldedPolicy(noisy, Shield(model.constraint, mode="project"))
     evaluate_policy(policy, venv, n_eval_episodes=4)  # type: ignore[arg-type]
     stats = policy.close_episodes()
