@@ -102,3 +102,29 @@ def test_the_policy_defaults_that_stored_runs_do_not_record_are_unchanged():
 
     defaults = {name: p.default for name, p in inspect.signature(DCRLPolicy).parameters.items()}
     assert (defaults["net_arch"], defaults["n_feasibility"], defaults["dff_net_arch"]) == (None, 2, None)
+
+
+def test_the_synchronisation_waits_for_another_process_that_synchronises(toycar_file, tmp_path):
+    """Two grid processes started side by side: the second must not take the first's half-copied runs for
+    partial ones (it once moved one aside to superseded/)."""
+    import subprocess
+    import threading
+
+    config, archive = config_for(toycar_file), tmp_path / "archive"
+    bs.run_scores(config, tmp_path / "out1", progress=False, archive=archive)
+    out = tmp_path / "out2"
+    out.mkdir()
+    other = subprocess.Popen(["sleep", "60"])  # a live process holding the results folder's lock
+    try:
+        (out / bs.store.LOCK_FILE).write_text(str(other.pid))
+        done: list = []
+        worker = threading.Thread(target=lambda: done.append(sync_archive(out, archive)))
+        worker.start()
+        worker.join(1.0)
+        assert worker.is_alive() and not list(out.glob(f"runs/**/{peers.RESULT_FILE}"))  # waiting, nothing copied
+    finally:
+        other.kill()
+        other.wait()
+    worker.join(10.0)  # the lock's process is gone: taken over
+    assert done == [(0, 2)] and not (out / bs.store.LOCK_FILE).exists()
+    assert not list(out.glob(f"runs/**/{peers.SUPERSEDED_DIR}"))

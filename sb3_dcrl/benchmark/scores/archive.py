@@ -15,14 +15,19 @@ The two copies are synchronised file by file:
   holds no checkpoint of another run. A checkpoint of the same run (equal settings) is moved aside to
   ``superseded/`` first, so that nothing measured is lost; a checkpoint of a run started since under other
   settings (a changed default) is left to resume.
+
+Grid processes started side by side each synchronise first, so the synchronisation holds a lock on the
+results folder (``running.lock`` beside ``runs/``): without it, one process could take another's half-copied
+run for a partial one and move it aside.
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 from sb3_dcrl.benchmark import peers
-from sb3_dcrl.benchmark.scores.store import SETTINGS_FILE
+from sb3_dcrl.benchmark.scores.store import SETTINGS_FILE, claim_run, release_run
 from sb3_dcrl.benchmark.scores.support import SUPPORT_FILE
 
 #: The files of a finished run that the archive keeps.
@@ -74,6 +79,16 @@ def sync_archive(out: str | Path, archive: str | Path) -> tuple[int, int]:
     :return: the number of runs archived (new or changed) and the number put back into ``out``
     """
     out, archive = Path(out), Path(archive)
+    while claim_run(out) is not None:  # another process is synchronising (a stale lock is taken over)
+        time.sleep(0.2)
+    try:
+        return _sync(out, archive)
+    finally:
+        release_run(out)
+
+
+def _sync(out: Path, archive: Path) -> tuple[int, int]:
+    """:func:`sync_archive` under the results folder's lock."""
     archived = sum(_copy_changed(out / run, archive / run) for run in _finished_runs(out))
     restored = 0
     for run in _finished_runs(archive):
