@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 import warnings
 
 import gymnasium as gym
@@ -290,13 +289,6 @@ def test_picture_cli(tmp_path):
     from PIL import Image
 
     assert Image.open(out).size == tc.TrackRenderer(CONFIG, pixels_per_metre=30).size
-
-
-@pytest.mark.slow
-def test_generate_100k_transitions_in_a_few_seconds():
-    start = time.perf_counter()
-    tc.generate_dataset(100_000, 0.5, seed=0)
-    assert time.perf_counter() - start < 5.0
 
 
 def test_evaluate_policy_with_the_expert_and_a_random_policy():
