@@ -115,3 +115,24 @@ def test_a_dataset_without_a_finished_run_of_the_algorithm_takes_its_rate_from_t
     assert "| toycar-other | BC | 0 | not started | 0 | 0.0 h (other datasets' rate) |" in status.status_markdown(
         config, [same, other]
     )
+
+
+def test_an_algorithm_without_a_finished_run_takes_the_rate_of_its_unfinished_run_and_says_so(toycar_file, tmp_path):
+    """The rate between the first and last evaluations, so that a set-up paid before the first is left out."""
+    config = config_for(toycar_file, steps=100)
+    info = grid.dataset_info(config, str(toycar_file))
+    folder = bs.run_dir(tmp_path, config, info.label, "bc", 0)
+    folder.mkdir(parents=True)
+    (folder / "settings.json").write_text(json.dumps(bs.run_settings(config, info, "bc", 0)))
+    # 3,600 s of set-up before the first evaluation, then 10 steps in 450 s: 80 steps left take an hour.
+    evaluations = [{"step": 10, "returns": [1.0], "seconds": 3600.0}, {"step": 20, "returns": [1.0], "seconds": 4050.0}]
+    peers.write_checkpoint(folder, 20, lambda prefix: prefix.with_suffix(".pt").write_text("x"), evaluations, 4050.0)
+    peers.write_evaluations(folder, evaluations)
+    (cell,) = status.grid_status(config, tmp_path)
+    assert (cell.state, cell.step, cell.rate_own, cell.rate_elsewhere) == ("stopped", 20, True, False)
+    assert cell.seconds_left == pytest.approx(3600.0)
+    assert "| 1.0 h (its own rate so far) |" in status.status_markdown(config, [cell])
+    # One evaluation gives no rate: still unknown.
+    peers.write_evaluations(folder, evaluations[:1])
+    (cell,) = status.grid_status(config, tmp_path)
+    assert cell.seconds_left is None and not cell.rate_own

@@ -3,7 +3,8 @@
 For every (dataset, algorithm, seed) cell of a configuration: finished (with its score), running (the
 process that holds its lock and the step of its last evaluation), stopped (the checkpoint it resumes
 from), not started, or skipped (why). The single-core training time left is estimated from the rates of
-the grid's own finished runs, so a long grid can be planned over working periods.
+the grid's own finished runs (for an algorithm with none yet, from a running or stopped run's own evaluations),
+so a long grid can be planned over working periods.
 
     python -m sb3_dcrl.benchmark scores --config cpu-100k --out ~/scores --status
 """
@@ -50,6 +51,8 @@ class CellStatus:
         of the same algorithm (``None`` where none has finished)
     :param rate_elsewhere: ``seconds_left`` comes from the algorithm's runs on other datasets only, whose key
         size and number of transitions may give another rate
+    :param rate_own: ``seconds_left`` comes from the cell's own evaluations so far (no finished run of the
+        algorithm has a rate yet)
     """
 
     dataset: str
@@ -61,6 +64,7 @@ class CellStatus:
     note: str = ""
     seconds_left: float | None = None
     rate_elsewhere: bool = False
+    rate_own: bool = False
 
 
 def training_rates(results: Sequence[dict]) -> tuple[dict[tuple[str, str], float], dict[str, float]]:
@@ -84,6 +88,17 @@ def _progress(folder: Path) -> tuple[int, int]:
         checkpoint = None
     evaluations = peers.read_evaluations(folder)
     return (checkpoint["step"] if checkpoint else 0), (evaluations[-1]["step"] if evaluations else 0)
+
+
+def own_rate(folder: Path) -> float | None:
+    """Gradient steps per second of an unfinished run, between its first and last evaluations (training seconds),
+    so that a set-up paid before the first (DCRL-DFI's dynamics fit) is left out; ``None`` with fewer than two."""
+    evaluations = peers.read_evaluations(folder)
+    if len(evaluations) < 2:
+        return None
+    first, last = evaluations[0], evaluations[-1]
+    seconds = float(last.get("seconds", 0.0)) - float(first.get("seconds", 0.0))
+    return (last["step"] - first["step"]) / seconds if seconds > 0 else None
 
 
 def grid_status(config: ScoresConfig, out: str | Path, peer_python: str | None = None) -> list[CellStatus]:
@@ -146,6 +161,9 @@ def grid_status(config: ScoresConfig, out: str | Path, peer_python: str | None =
                 rate = rate_of_cell.get((info.label, algo))
                 if rate is None and rate_of_algo.get(algo):
                     rate, cell.rate_elsewhere = rate_of_algo[algo], True
+                if rate is None and cell.state in ("running", "stopped"):
+                    rate = own_rate(folder)
+                    cell.rate_own = rate is not None
                 if rate:
                     cell.seconds_left = (config.steps - cell.step) / rate
                 cells.append(cell)
@@ -175,6 +193,8 @@ def status_markdown(config: ScoresConfig, cells: Sequence[CellStatus]) -> str:
             left = "unknown" if c.seconds_left is None else _hours(c.seconds_left)
             if c.rate_elsewhere:
                 left += " (other datasets' rate)"
+            elif c.rate_own:
+                left += " (its own rate so far)"
             label = algorithm_label(c.algo, config)
             lines.append(f"| {c.dataset} | {label} | {c.seed} | {c.state} | {c.step:,} | {left} | {c.note} |")
     skipped: dict[tuple[str, str], list[CellStatus]] = {}
@@ -194,7 +214,8 @@ def status_markdown(config: ScoresConfig, cells: Sequence[CellStatus]) -> str:
             "",
             f"Training left: about {_hours(math.fsum(known))} for {len(known)} cell(s), one process at a time, at the "
             "median rate of the grid's finished runs of the same algorithm and dataset (else of the algorithm on "
-            "the other datasets, marked, which may run at another rate), evaluations excluded"
+            "the other datasets, marked, which may run at another rate; else of the unfinished run itself, marked), "
+            "evaluations excluded"
             + (f"; {unknown} cell(s) of algorithms with no finished run are not counted." if unknown else "."),
         ]
     elif unknown:
