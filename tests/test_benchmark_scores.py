@@ -394,6 +394,17 @@ def test_the_paired_difference_by_hand():
     alone = [{**r, "algo": "dfg_alone", "final_score": r["final_score"] + 1.0} for r in runs if r["algo"] == "dcrl_dfg"]
     lines = "\n".join(paired_section(config, [*runs, *alone]))
     assert "| DFF alone − DCRL-DFG | 4 | +1.00 ± 0.00 |" in lines and "| DFF alone − PRDC ablation" in lines
+    # A pair the configuration names (two variants of a screen's rule), once only where it repeats another.
+    ablation_mean = [{**r, "algo": "ablation_mean", "final_score": r["final_score"] - 2.0} for r in alone]
+    variants = {"dfg_alone": variant, "ablation_mean": {**variant, "label": "ablation, mean"}}
+    paired = [["dfg_alone", "ablation_mean"], ["dfg_alone", "dcrl_dfg"]]
+    config = bs.ScoresConfig(
+        "s", ["a", "b"], ["dcrl_dfg", "dfg_alone", "ablation_mean"], [0, 1], 10, 5, 1, 1, variants=variants, paired=paired
+    )
+    lines = "\n".join(paired_section(config, [*runs, *alone, *ablation_mean]))
+    assert "| DFF alone − ablation, mean | 4 | +2.00 ± 0.00 |" in lines and lines.count("| DFF alone − DCRL-DFG |") == 1
+    with pytest.raises(ValueError, match="paired takes"):
+        bs.ScoresConfig("s", ["a"], ["dcrl_dfg"], [0], 10, 5, 1, 1, paired=[["dcrl_dfg", "typo"]])
 
 
 def test_variants_are_checked_and_labelled():

@@ -74,6 +74,9 @@ class ScoresConfig:
     :param not_run: why cells stay without a result, ``{algorithm: {dataset label or "*": reason}}``: the report
         lists every (dataset, algorithm) cell without a finished run, with this reason where one is given
         (the grid still runs such a cell when asked to)
+    :param paired: further ``[algorithm, other]`` pairs whose paired score difference the report gives (beside
+        the default's and each variant's against the default and the PRDC ablation): a screen's rule may compare
+        two of its variants
     """
 
     name: str
@@ -91,6 +94,7 @@ class ScoresConfig:
     checkpoint_every: int | None = None
     notes: list[str] = field(default_factory=list)
     not_run: dict[str, dict[str, str]] = field(default_factory=dict)
+    paired: list[list[str]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         for key, variant in self.variants.items():
@@ -107,6 +111,10 @@ class ScoresConfig:
         strays = [a for a in self.not_run if a not in ALGORITHMS and a not in self.variants]
         if strays:
             raise ValueError(f"not_run names unknown algorithms {strays}: choose from {[*ALGORITHMS, *self.variants]}.")
+        known = {*ALGORITHMS, *self.variants}
+        bad_pairs = [pair for pair in self.paired if len(pair) != 2 or not set(pair) <= known]
+        if bad_pairs:
+            raise ValueError(f"paired takes [algorithm, other] pairs of known algorithms, got {bad_pairs}.")
         if self.checkpoint_every is not None and (self.checkpoint_every < 1 or self.checkpoint_every % self.eval_every):
             raise ValueError(
                 f"checkpoint_every ({self.checkpoint_every}) must be a multiple of eval_every ({self.eval_every})."

@@ -386,11 +386,13 @@ def paired_difference(results: Sequence[dict[str, Any]], algo: str, other: str) 
 
 
 def paired_section(config: ScoresConfig, results: Sequence[dict[str, Any]]) -> list[str]:
-    """The report's lines for :data:`PAIRED_COMPARISONS`, and for each screened variant of the configuration against
-    the default and the PRDC ablation (none where a pair of algorithms is not in the grid)."""
+    """The report's lines for :data:`PAIRED_COMPARISONS`, for each screened variant of the configuration against
+    the default and the PRDC ablation, and for the configuration's own ``paired`` (none where a pair of algorithms
+    is not in the grid)."""
     lines = []
     screened = [(variant, other) for variant in config.variants for other in ("dcrl_dfg", "prdc_ablation")]
-    for algo, other in [*PAIRED_COMPARISONS, *screened]:
+    named = [(algo, other) for algo, other in config.paired]
+    for algo, other in dict.fromkeys([*PAIRED_COMPARISONS, *screened, *named]):
         done = paired_difference(results, algo, other) if {algo, other} <= set(config.algorithms) else None
         if done is None:
             continue
