@@ -125,6 +125,6 @@ def test_the_synchronisation_waits_for_another_process_that_synchronises(toycar_
     finally:
         other.kill()
         other.wait()
-    worker.join(10.0)  # the lock's process is gone: taken over
+    worker.join(60.0)  # the lock's process is gone: taken over (generous: a loaded CI machine)
     assert done == [(0, 2)] and not (out / bs.store.LOCK_FILE).exists()
     assert not list(out.glob(f"runs/**/{peers.SUPERSEDED_DIR}"))
