@@ -20,6 +20,7 @@ from sb3_dcrl.benchmark import peers
 from sb3_dcrl.benchmark import scores as bs
 from sb3_dcrl.benchmark.scores import grid
 from sb3_dcrl.common.checkpoint import load_checkpoint, save_checkpoint
+from sb3_dcrl.common.dynamics import EnsembleDynamicsModel
 from sb3_dcrl.datasets.loaders import save_npz
 from sb3_dcrl.envs import toy_car
 
@@ -128,6 +129,42 @@ def test_a_stopped_run_resumes_to_the_same_networks_and_evaluations(toycar_file,
         second = th.load(str(peers.read_checkpoint(folder)["prefix"]) + ".bc.pt", weights_only=True)
         assert all(th.equal(first["net"][k], second["net"][k]) for k in first["net"])
         return
+    first, second = policy_tensors(final_model(done)), policy_tensors(final_model(folder))
+    assert first.keys() == second.keys() and len(first) > 10
+    assert all(th.equal(first[k], second[k]) for k in first), "resumed networks differ from the uninterrupted run"
+
+
+def test_a_dfi_run_stopped_after_its_dynamics_fit_resumes_without_fitting_again(toycar_file, tmp_path, monkeypatch):
+    config = config_for(toycar_file, ["dfi_sync"])
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    bs.run_scores(config, whole, progress=False)
+
+    original, calls = peers.evaluate_returns, []
+
+    def stop_at_first_evaluation(*args, **kwargs):
+        calls.append(1)
+        raise KeyboardInterrupt("stopped")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(grid.peers, "evaluate_returns", stop_at_first_evaluation)
+        with pytest.raises(KeyboardInterrupt):
+            bs.run_scores(config, parts, progress=False)
+    folder = bs.run_dir(parts, config, "toycar-resume", "dfi_sync", 0)
+    record = peers.read_checkpoint(folder)
+    assert calls == [1] and record["step"] == 0 and record["evaluations"] == [] and record["seconds"] > 0
+    (folder / bs.LOCK_FILE).write_text("999999999")
+
+    def no_second_fit(*args, **kwargs):
+        raise AssertionError("the resumed run fitted its dynamics model again")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(EnsembleDynamicsModel, "fit", no_second_fit)
+        patch.setattr(grid.peers, "evaluate_returns", original)
+        bs.run_scores(config, parts, progress=False)
+    done = bs.run_dir(whole, config, "toycar-resume", "dfi_sync", 0)
+    assert peers.read_result(folder)["resumed_at"] == 0
+    evaluations = [(e["step"], e["returns"]) for e in peers.read_evaluations(folder)]
+    assert evaluations == [(e["step"], e["returns"]) for e in peers.read_evaluations(done)]
     first, second = policy_tensors(final_model(done)), policy_tensors(final_model(folder))
     assert first.keys() == second.keys() and len(first) > 10
     assert all(th.equal(first[k], second[k]) for k in first), "resumed networks differ from the uninterrupted run"

@@ -251,13 +251,34 @@ class DCRL_DFI(DFFActorCritic):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfDCRL_DFI:
-        if self.dataset is not None and self.dynamics_model is not None and not self.dynamics_model.is_fitted:
-            fit_kwargs = {"progress_bar": progress_bar, "max_epochs": 100, **self.dynamics_fit_kwargs}
-            stats = self.dynamics_model.fit(self.dataset, **fit_kwargs)
-            self.dynamics_stats_ = {key: stats[key] for key in ("epochs", "elite_holdout_mse", "time_s") if key in stats}
-            if self.verbose >= 1:
-                print(f"dynamics model fitted: {self.dynamics_stats_}")
+        self.fit_dynamics(progress_bar)
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
+
+    @property
+    def needs_dynamics_fit(self) -> bool:
+        """Whether the next :meth:`learn` (or :meth:`fit_dynamics`) fits the dynamics model first."""
+        return self.dataset is not None and self.dynamics_model is not None and not self.dynamics_model.is_fitted
+
+    def fit_dynamics(self, progress_bar: bool = False) -> dict[str, Any] | None:
+        """Fit the dynamics model on the dataset, if it is not fitted yet (``learn()`` calls this first).
+
+        Call it before ``learn()`` to save a checkpoint of the fitted model (the fit is the longest part of a
+        short run; the scores grid does so): a run resumed from it does not fit again.
+
+        :param progress_bar: show the fit's epochs
+        :return: the fit's ``epochs``, ``elite_holdout_mse`` and ``time_s`` (also ``dynamics_stats_``), or
+            ``None`` when there was nothing to fit
+        """
+        if not self.needs_dynamics_fit:
+            return None
+        assert self.dataset is not None and self.dynamics_model is not None
+        fit_kwargs = {"progress_bar": progress_bar, "max_epochs": 100, **self.dynamics_fit_kwargs}
+        stats = self.dynamics_model.fit(self.dataset, **fit_kwargs)
+        fitted: dict[str, Any] = {key: stats[key] for key in ("epochs", "elite_holdout_mse", "time_s") if key in stats}
+        self.dynamics_stats_ = fitted
+        if self.verbose >= 1:
+            print(f"dynamics model fitted: {fitted}")
+        return fitted
 
     # ------------------------------------------------------------------------------------------ training
     def _rollout(self) -> None:

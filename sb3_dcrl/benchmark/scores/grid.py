@@ -138,8 +138,15 @@ def train_in_package(
     else:
         model = load_in_package(class_name, checkpoint["prefix"], env, data)
         done, train_seconds, evaluations = checkpoint["step"], checkpoint["seconds"], checkpoint["evaluations"]
-        _progress(bar, done, evaluations[-1], info)
+        if evaluations:
+            _progress(bar, done, evaluations[-1], info)
     peers.write_evaluations(folder, evaluations)
+    if getattr(model, "needs_dynamics_fit", False):
+        # DCRL-DFI's dynamics fit (half an hour on a busy core) gets its own checkpoint at step 0.
+        start = time.perf_counter()
+        model.fit_dynamics()
+        train_seconds += time.perf_counter() - start
+        peers.write_checkpoint(folder, 0, functools.partial(save_in_package, model), evaluations, train_seconds)
     checkpoint_every = config.checkpoint_every or config.eval_every
     for evaluation in range(done // config.eval_every, config.steps // config.eval_every):
         start = time.perf_counter()
