@@ -136,3 +136,16 @@ def test_an_algorithm_without_a_finished_run_takes_the_rate_of_its_unfinished_ru
     peers.write_evaluations(folder, evaluations[:1])
     (cell,) = status.grid_status(config, tmp_path)
     assert cell.seconds_left is None and not cell.rate_own
+
+
+def test_a_run_stopped_at_its_step_0_checkpoint_is_stopped_not_unstarted(toycar_file, tmp_path):
+    """DCRL-DFI's checkpoint after its dynamics fit, before any evaluation."""
+    config = config_for(toycar_file, steps=100)
+    info = grid.dataset_info(config, str(toycar_file))
+    folder = bs.run_dir(tmp_path, config, info.label, "bc", 0)
+    folder.mkdir(parents=True)
+    (folder / "settings.json").write_text(json.dumps(bs.run_settings(config, info, "bc", 0)))
+    peers.write_checkpoint(folder, 0, lambda prefix: prefix.with_suffix(".pt").write_text("x"), [], 1800.0)
+    peers.write_evaluations(folder, [])
+    (cell,) = status.grid_status(config, tmp_path)
+    assert (cell.state, cell.step, cell.note) == ("stopped", 0, "resumes at step 0 (dynamics fitted)")

@@ -16,6 +16,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -80,20 +81,18 @@ def training_rates(results: Sequence[dict]) -> tuple[dict[tuple[str, str], float
     return {k: median(v) for k, v in by_cell.items()}, {k: median(v) for k, v in by_algo.items()}
 
 
-def _progress(folder: Path) -> tuple[int, int]:
-    """The step of the run's last complete checkpoint, and of its last evaluation (0 where there is none)."""
+def _progress(folder: Path) -> tuple[int | None, list[dict[str, Any]]]:
+    """The step of the run's last complete checkpoint (``None`` where there is none), and its evaluations."""
     try:
         checkpoint = peers.read_checkpoint(folder)
     except FileNotFoundError:  # a pointer whose files are gone: the run starts again
         checkpoint = None
-    evaluations = peers.read_evaluations(folder)
-    return (checkpoint["step"] if checkpoint else 0), (evaluations[-1]["step"] if evaluations else 0)
+    return (checkpoint["step"] if checkpoint else None), peers.read_evaluations(folder)
 
 
-def own_rate(folder: Path) -> float | None:
+def own_rate(evaluations: list[dict[str, Any]]) -> float | None:
     """Gradient steps per second of an unfinished run, between its first and last evaluations (training seconds),
     so that a set-up paid before the first (DCRL-DFI's dynamics fit) is left out; ``None`` with fewer than two."""
-    evaluations = peers.read_evaluations(folder)
     if len(evaluations) < 2:
         return None
     first, last = evaluations[0], evaluations[-1]
@@ -144,17 +143,19 @@ def grid_status(config: ScoresConfig, out: str | Path, peer_python: str | None =
                     cell.seconds_left = 0.0
                     cells.append(cell)
                     continue
-                stored = folder / SETTINGS_FILE
+                stored, evaluations = folder / SETTINGS_FILE, list[dict[str, Any]]()
                 if stored.is_file() and not settings_compatible(json.loads(stored.read_text()), settings, class_name):
                     cell.note = "started under other settings: runs again from step 0"
                 else:
-                    resumes_at, evaluated = _progress(folder)
+                    resumes_at, evaluations = _progress(folder)
+                    evaluated = evaluations[-1]["step"] if evaluations else 0
                     owner = lock_owner(folder)
                     if owner is not None:
-                        cell.state, cell.step, cell.note = "running", max(resumes_at, evaluated), f"process {owner}"
-                    elif resumes_at > 0:
+                        cell.state, cell.step, cell.note = "running", max(resumes_at or 0, evaluated), f"process {owner}"
+                    elif resumes_at is not None:
                         cell.state, cell.step = "stopped", resumes_at
-                        cell.note = f"resumes at step {resumes_at}"
+                        # A step-0 checkpoint is DCRL-DFI's, taken after its dynamics fit.
+                        cell.note = f"resumes at step {resumes_at}" + (" (dynamics fitted)" if resumes_at == 0 else "")
                 reason = config.not_run.get(algo, {})
                 if cell.state == "not started" and (info.label in reason or "*" in reason):
                     cell.note = reason.get(info.label, reason.get("*", ""))
@@ -162,7 +163,7 @@ def grid_status(config: ScoresConfig, out: str | Path, peer_python: str | None =
                 if rate is None and rate_of_algo.get(algo):
                     rate, cell.rate_elsewhere = rate_of_algo[algo], True
                 if rate is None and cell.state in ("running", "stopped"):
-                    rate = own_rate(folder)
+                    rate = own_rate(evaluations)
                     cell.rate_own = rate is not None
                 if rate:
                     cell.seconds_left = (config.steps - cell.step) / rate
