@@ -216,6 +216,10 @@ def main(args: argparse.Namespace) -> None:
                 shares.setdefault(f"{name}_next_skipped_fraction", []).append(
                     timing["next_skipped"] / max(1.0, timing["next_queries"])
                 )
+                # Lower-bound searches left out because the DFF already lies above every cost they could give.
+                shares.setdefault(f"{name}_extra_skipped_fraction", []).append(
+                    timing["extra_skipped"] / max(1.0, timing["extra_queries"])
+                )
                 queries = max(1, constraint.refined_count - refined0)
                 shares.setdefault(f"{name}_tree_improved_fraction", []).append(
                     (constraint.tree_improved_count - improved0) / queries
