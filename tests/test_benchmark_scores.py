@@ -83,9 +83,14 @@ def test_grid_runs_resumes_and_reports_from_stored_results(toycar_file, tmp_path
         assert 0.0 <= r["ood_rate"] <= 1.0 and 0.0 <= r["ood_rate_visited"] <= 1.0
     report = bs.write_report(config, results, tmp_path)
     text = report.read_text()
-    # Three tables (score, best evaluation, OOD rate) of four in-package cells each.
-    assert "| toycar-tiny |" in text and text.count("(n = 2)") == 12 and "PRDC ablation" in text
+    # Three tables (score, best evaluation, OOD rate) of four in-package cells each, and the DFF's AUROC of the
+    # two with DFF networks (DCRL-DFG and DCRL-DFI; the ablation trains none, BC has none).
+    assert "| toycar-tiny |" in text and text.count("(n = 2)") == 14 and "PRDC ablation" in text
     assert "Out-of-distribution rate at the end of training" in text
+    auroc = text.split("AUROC of the DFF at the end of training")[1].split("Settings of each algorithm")[0]
+    assert auroc.count("(n = 2)") == 2 and "BC" not in auroc.split("\n|---")[0]
+    for r in results:
+        assert (0.0 <= r["dff_auroc"] <= 1.0) == (r["algo"] in ("dcrl_dfg", "dcrl_dfi")), r["algo"]
     # Each run records the machine it ran on; one machine: no warning under the time table.
     assert all(r["machine"]["cores"] == os.cpu_count() and r["machine"]["cpu"] for r in results)
     assert "more than one machine" not in text
@@ -444,6 +449,47 @@ def test_the_end_of_training_ood_rate_is_the_exact_share_beyond_epsilon(toycar_f
     assert support["ood_rate"] == pytest.approx(float((distance > constraint.epsilon).mean()))
     assert support["states"] == 400 and support["episodes"] == 2 and support["visited_pairs"] > 0
     assert 0.0 <= support["ood_rate_visited"] <= 1.0
+    # The DFF's AUROC over all labelled pairs of dff-diagnostics' set, against a brute-force Mann-Whitney count.
+    from sb3_dcrl.benchmark import dff_diagnostics as dd
+
+    reference = support_constraint(data, env)
+    bounds = dd.observation_bounds_of(env)
+    evaluation = dd.build_evaluation_set(data, reference, n_states=support["dff"]["states"], observation_bounds=bounds, seed=0)
+    scores = np.concatenate([model.feasibility(f.observations, f.actions) for f in evaluation.families.values()])
+    labels = np.concatenate([f.labels for f in evaluation.families.values()])
+    ood, in_data = scores[labels == dd.OOD], scores[labels == dd.ID]
+    above = (ood[:, None] > in_data[None]).mean() + 0.5 * (ood[:, None] == in_data[None]).mean()
+    assert len(ood) and len(in_data)
+    assert support["dff"]["auroc_all"] == pytest.approx(above)
+    assert support["dff"]["states"] == len(data)  # all 1,500 states: fewer than DFF_STATES
+
+
+def support_constraint(data, env):
+    from sb3_dcrl.common.constraint import DatasetConstraint
+
+    return DatasetConstraint(data, action_space=env.action_space, candidate_neighbours=0)
+
+
+def test_a_run_without_dff_stores_none_and_an_old_measurement_is_redone_where_its_checkpoint_is(toycar_file, tmp_path):
+    """BC has no DFF: ``dff`` is None (measured, nothing to score). A DCRL-DFG run measured before the AUROC was
+    part of the measurement (no ``dff`` key) is measured again by ``scores --support`` while its checkpoint is
+    there, and not once it is gone (a run put back from the archive)."""
+    from sb3_dcrl.benchmark.scores.support import SUPPORT_FILE, read_support
+
+    config = tiny_config(toycar_file, algorithms=["dcrl_dfg", "bc"], seeds=[0])
+    grid.run_scores(config, out=tmp_path, progress=False)
+    bc = grid.run_dir(tmp_path, config, grid.dataset_label(str(toycar_file)), "bc", 0)
+    dfg = grid.run_dir(tmp_path, config, grid.dataset_label(str(toycar_file)), "dcrl_dfg", 0)
+    assert read_support(bc)["dff"] is None
+    assert 0.0 <= read_support(dfg)["dff"]["auroc_all"] <= 1.0
+    old = {k: v for k, v in read_support(dfg).items() if k != "dff"}
+    (dfg / SUPPORT_FILE).write_text(json.dumps(old))
+    assert grid.measure_missing_support(config, tmp_path) == 1
+    assert "dff" in read_support(dfg) and grid.measure_missing_support(config, tmp_path) == 0
+    (dfg / SUPPORT_FILE).write_text(json.dumps(old))
+    (dfg / peers.CHECKPOINT_FILE).unlink()
+    assert grid.measure_missing_support(config, tmp_path) == 0
+    assert "dff" not in read_support(dfg)
 
 
 FAKE_PEER = """

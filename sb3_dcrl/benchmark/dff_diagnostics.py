@@ -224,7 +224,8 @@ class EvaluationSet:
     reference: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
-def _observation_bounds(env: gym.Env) -> tuple[np.ndarray, np.ndarray] | None:
+def observation_bounds_of(env: gym.Env) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ``(low, high)`` of the env's observation box to clip perturbed states to, or ``None`` when unbounded."""
     space = env.observation_space
     if isinstance(space, gym.spaces.Box) and np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high)):
         return space.low.reshape(-1).astype(np.float32), space.high.reshape(-1).astype(np.float32)
@@ -485,7 +486,7 @@ def run(
     assert isinstance(env.action_space, gym.spaces.Box)
     constraint = DatasetConstraint(data, action_space=env.action_space, candidate_neighbours=0)
     evaluation = build_evaluation_set(
-        data, constraint, n_states, pairs_per_state, observation_bounds=_observation_bounds(env), seed=pairs_seed
+        data, constraint, n_states, pairs_per_state, observation_bounds=observation_bounds_of(env), seed=pairs_seed
     )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -371,7 +371,8 @@ def measure_finished_run(config: ScoresConfig, cell: Cell, peer_python: str | No
 def measure_missing_support(config: ScoresConfig, out: str | Path, peer_python: str | None = None) -> int:
     """Measure every finished run of ``config`` in ``out`` that has no measurement yet; returns how many. The
     d3rlpy runs are measured only with ``peer_python``, and only where their last checkpoint is still in ``out``
-    (a run put back from the archive has none)."""
+    (a run put back from the archive has none). An in-package run measured before the DFF's AUROC was part of
+    the measurement is measured again where its checkpoint is still there."""
     from sb3_dcrl.benchmark.scores.support import read_support
 
     measured = 0
@@ -380,9 +381,13 @@ def measure_missing_support(config: ScoresConfig, out: str | Path, peer_python: 
         for seed in config.seeds:
             for algo in config.algorithms:
                 folder = run_dir(out, config, dataset_label(spec), algo, seed)
-                if read_support(folder) is not None or peers.read_result(folder) is None:
+                if peers.read_result(folder) is None:
                     continue
-                if not is_in_package(algo, config) and (peer_python is None or peers.read_checkpoint(folder) is None):
+                in_package, support = is_in_package(algo, config), read_support(folder)
+                lacks_dff = in_package and support is not None and "dff" not in support
+                if support is not None and not (lacks_dff and peers.read_checkpoint(folder) is not None):
+                    continue
+                if not in_package and (peer_python is None or peers.read_checkpoint(folder) is None):
                     continue
                 info = info or dataset_info(config, spec)
                 measured += measure_finished_run(config, Cell(info, algo, seed, folder), peer_python) is not None

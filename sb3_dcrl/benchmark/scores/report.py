@@ -21,7 +21,7 @@ from sb3_dcrl.benchmark.scores.config import (
     is_in_package,
 )
 from sb3_dcrl.benchmark.scores.store import constructor_defaults, is_legacy_default, unread_defaults
-from sb3_dcrl.benchmark.scores.support import SUPPORT_EPISODES, read_support
+from sb3_dcrl.benchmark.scores.support import DFF_STATES, SUPPORT_EPISODES, read_support
 
 
 def collect_results(out: str | Path, config: ScoresConfig) -> list[dict[str, Any]]:
@@ -53,6 +53,8 @@ def collect_results(out: str | Path, config: ScoresConfig) -> list[dict[str, Any
                 # End-of-training out-of-distribution rates (in-package runs; NaN where not measured).
                 "ood_rate": float(support.get("ood_rate", np.nan)),
                 "ood_rate_visited": float(support.get("ood_rate_visited", np.nan)),
+                # The DFF's AUROC over all labelled pairs at the end of training (NaN without a DFF or a measurement).
+                "dff_auroc": float((support.get("dff") or {}).get("auroc_all", np.nan)),
                 "machine": result.get("machine"),
             }
         )
@@ -71,6 +73,8 @@ def summarize(results: Sequence[dict[str, Any]], config: ScoresConfig | None = N
         ood = np.array([r.get("ood_rate", np.nan) for r in group])
         ood_visited = np.array([r.get("ood_rate_visited", np.nan) for r in group])
         measured = ~np.isnan(ood)
+        auroc = np.array([r.get("dff_auroc", np.nan) for r in group])
+        auroc = auroc[~np.isnan(auroc)]
         rows.append(
             {
                 "dataset": dataset,
@@ -89,6 +93,9 @@ def summarize(results: Sequence[dict[str, Any]], config: ScoresConfig | None = N
                 "ood_visited_mean": float(ood_visited[measured].mean()) if measured.any() else np.nan,
                 "ood_visited_std": float(ood_visited[measured].std()) if measured.any() else np.nan,
                 "ood_seeds": int(measured.sum()),
+                "dff_auroc_mean": float(auroc.mean()) if len(auroc) else np.nan,
+                "dff_auroc_std": float(auroc.std()) if len(auroc) else np.nan,
+                "dff_auroc_seeds": len(auroc),
             }
         )
     order = {a: i for i, a in enumerate(report_order(config))}
@@ -104,9 +111,12 @@ def markdown_table(config: ScoresConfig, rows: Sequence[dict[str, Any]], column:
     """Datasets × algorithms; each cell ``mean ± std (n = seeds)`` of the normalised score (``column="score"``,
     the best in bold) or of the best evaluation (``"best"``), or the mean training time and gradient steps
     per second of a run (``"time"``, evaluations excluded), or the end-of-training out-of-distribution rates at
-    dataset states and at visited states (``"ood"``, :mod:`~sb3_dcrl.benchmark.scores.support`)."""
+    dataset states and at visited states (``"ood"``, :mod:`~sb3_dcrl.benchmark.scores.support`), or the AUROC
+    of the DFF at the end of training (``"auroc"``, the algorithms with a DFF only)."""
     datasets = list(dict.fromkeys(r["dataset"] for r in rows))
     algos = [a for a in config.algorithms if any(r["algo"] == a for r in rows)]
+    if column == "auroc":
+        algos = [a for a in algos if any(r["algo"] == a and r.get("dff_auroc_seeds") for r in rows)]
     cell = {(r["dataset"], r["algo"]): r for r in rows}
     lines = [
         "| dataset | " + " | ".join(algorithm_label(a, config) for a in algos) + " |",
@@ -123,6 +133,10 @@ def markdown_table(config: ScoresConfig, rows: Sequence[dict[str, Any]], column:
                 continue
             if column == "time":
                 cells.append(f"{r['train_seconds_mean']:.0f} s ({r['steps_per_second_mean']:.0f} steps/s)")
+                continue
+            if column == "auroc":
+                n = r.get("dff_auroc_seeds")
+                cells.append(f"{r['dff_auroc_mean']:.3f} ± {r['dff_auroc_std']:.3f} (n = {n})" if n else "not measured")
                 continue
             if column == "ood":
                 cells.append(
@@ -231,6 +245,22 @@ def ood_section(config: ScoresConfig, rows: Sequence[dict[str, Any]]) -> list[st
         "seeds; a d3rlpy run is measured where its last checkpoint was kept, `scores --support --peer-python`):",
         "",
         markdown_table(config, rows, column="ood"),
+        "",
+    ]
+
+
+def auroc_section(config: ScoresConfig, rows: Sequence[dict[str, Any]]) -> list[str]:
+    """The report's lines on the DFF's AUROC at the end of training, if any run was measured."""
+    if not any(r.get("dff_auroc_seeds") for r in rows):
+        return []
+    return [
+        "AUROC of the DFF at the end of training: `model.feasibility(s, a)` as an out-of-distribution score on "
+        f"`dff-diagnostics`' labelled pairs at {DFF_STATES:,} held dataset states (dataset actions, actions with "
+        "noise, states and actions with noise, uniform actions; labelled by exact distance under one constraint of "
+        "the package defaults), over all labelled pairs (mean ± std over the measured seeds; the DFF issue asks "
+        "0.95 or above; runs measured before this was part of `scores --support` show none):",
+        "",
+        markdown_table(config, rows, column="auroc"),
         "",
     ]
 
@@ -469,6 +499,7 @@ def report_markdown(config: ScoresConfig, results: Sequence[dict[str, Any]], plo
             "",
             *machines_section(results),
             *ood_section(config, rows),
+            *auroc_section(config, rows),
             "Settings of each algorithm in this configuration:",
             "",
             hyperparameter_table(config),
@@ -495,7 +526,7 @@ def write_report(
         writer.writeheader()
         writer.writerows(rows)
     run_fields = ["dataset", "algo", "seed", "steps", "eval_every", "eval_episodes", "final_score", "best_score"]
-    run_fields += ["final_return", "train_seconds", "steps_per_second", "ood_rate", "ood_rate_visited"]
+    run_fields += ["final_return", "train_seconds", "steps_per_second", "ood_rate", "ood_rate_visited", "dff_auroc"]
     with (out / "runs.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=run_fields, extrasaction="ignore")
         writer.writeheader()

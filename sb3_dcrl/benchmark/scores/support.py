@@ -10,6 +10,12 @@ ablation and BC are judged on one scale. Two rates, each the share of pairs with
 - ``ood_rate_visited``: at the states the deterministic policy visits in a few evaluation episodes, which
   includes the states it reaches by leaving the data.
 
+For a model with DFF networks (DCRL-DFG, DCRL-DFI, and the PRDC ablation where it trains them) it also stores
+``dff``: how well ``model.feasibility`` tells in- from out-of-distribution pairs at the end of training, the
+AUROC and rank correlations of ``dff-diagnostics`` (:func:`sb3_dcrl.benchmark.dff_diagnostics.score_metrics`) on
+that experiment's labelled pairs at :data:`DFF_STATES` held dataset states, labelled by the same constraint. It
+makes the DFF issue's AUROC criterion a property of each grid run, kept in the archive with its score.
+
 The d3rlpy peers' models live in another Python: :func:`measure_peer_support` has the peer Python act
 (``peers.py --policy-pairs``) at the same states and in the same episodes, and measures its pairs here, with
 the same constraint. It needs the run's last checkpoint, which only the machine that trained it holds.
@@ -34,6 +40,8 @@ SUPPORT_STATES = 10_000
 #: evaluation episodes of ``ood_rate_visited``: one policy's per-episode rates spread by up to 0.2 (sd), so that
 #: the mean of 5 episodes moved by up to 0.1 between reset seeds (docs/benchmarks.md, the drift screen)
 SUPPORT_EPISODES = 20
+#: held dataset states of the DFF's labelled pairs (``dff-diagnostics``' default, four families of pairs at each)
+DFF_STATES = 2000
 
 
 def measure_support(
@@ -74,7 +82,35 @@ def measure_support(
     # The pairs the policy visits: each episode reset with its own seed, the actions it took.
     run = rollout(env, lambda obs, _episodes: act(obs), n_episodes=episodes, reset_seed=lambda _slot, i: seed + i)
     visited = (run.observations, run.actions)
-    return support_rates(data, env.action_space, checkpoint["step"], (obs, act(obs)), visited, episodes)
+    support = support_rates(data, env.action_space, checkpoint["step"], (obs, act(obs)), visited, episodes)
+    # None says "measured, no DFF" (a PRDC ablation without DFF networks, BC), so that it is not measured again.
+    support["dff"] = dff_scores(model, data, env, seed=seed) if getattr(model, "trains_dff", False) else None
+    return support
+
+
+def dff_scores(model: Any, data: Any, env: Any, states: int = DFF_STATES, seed: int = 0) -> dict[str, Any]:
+    """How well a model's DFF tells in- from out-of-distribution pairs: ``dff-diagnostics``' metrics of
+    ``model.feasibility`` (tolerance level 1) on its labelled pairs at ``states`` held dataset states.
+
+    The pairs and labels are those of ``python -m sb3_dcrl.benchmark dff-diagnostics`` with its defaults (the
+    same evaluation set for a given dataset and ``seed``), labelled by exact distance under one constraint of
+    the package defaults, so the figures of different algorithms and runs compare.
+
+    :param model: a model with DFF networks (``model.trains_dff``)
+    :param data: its dataset (an ``OfflineDataset``)
+    :param env: its environment (for the action space and the bounds of perturbed states)
+    :param states: held dataset states
+    :param seed: seed of the held states and of the pairs' noise
+    """
+    from sb3_dcrl.benchmark.dff_diagnostics import build_evaluation_set, observation_bounds_of, score_metrics
+    from sb3_dcrl.common.constraint import DatasetConstraint
+
+    constraint = DatasetConstraint(data, action_space=env.action_space, candidate_neighbours=0)
+    evaluation = build_evaluation_set(
+        data, constraint, n_states=states, observation_bounds=observation_bounds_of(env), seed=seed
+    )
+    metrics = score_metrics(model.feasibility, evaluation)
+    return {"states": len(evaluation.states), **{k: float(v) for k, v in metrics.items()}}
 
 
 def drawn_states(data: Any, states: int = SUPPORT_STATES, seed: int = 0) -> np.ndarray:
