@@ -452,9 +452,8 @@ def test_the_end_of_training_ood_rate_is_the_exact_share_beyond_epsilon(toycar_f
     # The DFF's AUROC over all labelled pairs of dff-diagnostics' set, against a brute-force Mann-Whitney count.
     from sb3_dcrl.benchmark import dff_diagnostics as dd
 
-    reference = support_constraint(data, env)
-    bounds = dd.observation_bounds_of(env)
-    evaluation = dd.build_evaluation_set(data, reference, n_states=support["dff"]["states"], observation_bounds=bounds, seed=0)
+    # The same pairs, rebuilt here: dff-diagnostics' reference set at every state of the small dataset.
+    evaluation = dd.reference_evaluation_set(data, env, n_states=support["dff"]["states"], seed=0)[1]
     scores = np.concatenate([model.feasibility(f.observations, f.actions) for f in evaluation.families.values()])
     labels = np.concatenate([f.labels for f in evaluation.families.values()])
     ood, in_data = scores[labels == dd.OOD], scores[labels == dd.ID]
@@ -462,12 +461,6 @@ def test_the_end_of_training_ood_rate_is_the_exact_share_beyond_epsilon(toycar_f
     assert len(ood) and len(in_data)
     assert support["dff"]["auroc_all"] == pytest.approx(above)
     assert support["dff"]["states"] == len(data)  # all 1,500 states: fewer than DFF_STATES
-
-
-def support_constraint(data, env):
-    from sb3_dcrl.common.constraint import DatasetConstraint
-
-    return DatasetConstraint(data, action_space=env.action_space, candidate_neighbours=0)
 
 
 def test_a_run_without_dff_stores_none_and_an_old_measurement_is_redone_where_its_checkpoint_is(toycar_file, tmp_path):

@@ -202,9 +202,9 @@ def test_benchmark_lists_the_experiment(capsys):
 
 
 def test_observation_bounds_only_when_finite():
-    assert dd.observation_bounds_of(gym.make("Pendulum-v1")) is not None
-    assert dd.observation_bounds_of(gym.make("MountainCarContinuous-v0")) is not None
-    assert dd.observation_bounds_of(gym.make("Hopper-v5")) is None
+    assert dd._observation_bounds(gym.make("Pendulum-v1")) is not None
+    assert dd._observation_bounds(gym.make("MountainCarContinuous-v0")) is not None
+    assert dd._observation_bounds(gym.make("Hopper-v5")) is None
 
 
 def test_report_only_rewrites_from_the_json(pendulum_data, tmp_path, capsys):

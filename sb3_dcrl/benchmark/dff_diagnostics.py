@@ -224,8 +224,7 @@ class EvaluationSet:
     reference: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
-def observation_bounds_of(env: gym.Env) -> tuple[np.ndarray, np.ndarray] | None:
-    """The ``(low, high)`` of the env's observation box to clip perturbed states to, or ``None`` when unbounded."""
+def _observation_bounds(env: gym.Env) -> tuple[np.ndarray, np.ndarray] | None:
     space = env.observation_space
     if isinstance(space, gym.spaces.Box) and np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high)):
         return space.low.reshape(-1).astype(np.float32), space.high.reshape(-1).astype(np.float32)
@@ -305,6 +304,26 @@ def build_evaluation_set(
         "key_distance": score_metrics(lambda o, a: constraint.distance(o, a), evaluation),
     }
     return evaluation
+
+
+def reference_evaluation_set(
+    data: OfflineDataset, env: gym.Env, n_states: int = 2000, pairs_per_state: int = 1, seed: int = 0
+) -> tuple[DatasetConstraint, EvaluationSet]:
+    """The experiment's reference constraint (the package defaults, exact searches only) and its labelled pairs
+    (:func:`build_evaluation_set`, perturbed states clipped to the env's observation box where it is bounded).
+
+    :param data: the dataset
+    :param env: its environment (action space and observation bounds)
+    :param n_states: held dataset states
+    :param pairs_per_state: pairs of each perturbed family per held state
+    :param seed: seed of the states and of the noise
+    """
+    assert isinstance(env.action_space, gym.spaces.Box)
+    constraint = DatasetConstraint(data, action_space=env.action_space, candidate_neighbours=0)
+    evaluation = build_evaluation_set(
+        data, constraint, n_states, pairs_per_state, observation_bounds=_observation_bounds(env), seed=seed
+    )
+    return constraint, evaluation
 
 
 # ---------------------------------------------------------------------------------------------- metrics
@@ -483,11 +502,7 @@ def run(
     if not env_id:
         raise ValueError("the dataset names no env_id: pass --env.")
     env = gym.make(env_id)
-    assert isinstance(env.action_space, gym.spaces.Box)
-    constraint = DatasetConstraint(data, action_space=env.action_space, candidate_neighbours=0)
-    evaluation = build_evaluation_set(
-        data, constraint, n_states, pairs_per_state, observation_bounds=observation_bounds_of(env), seed=pairs_seed
-    )
+    constraint, evaluation = reference_evaluation_set(data, env, n_states, pairs_per_state, pairs_seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results: dict[str, Any] = {

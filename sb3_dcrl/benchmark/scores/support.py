@@ -102,13 +102,9 @@ def dff_scores(model: Any, data: Any, env: Any, states: int = DFF_STATES, seed: 
     :param states: held dataset states
     :param seed: seed of the held states and of the pairs' noise
     """
-    from sb3_dcrl.benchmark.dff_diagnostics import build_evaluation_set, observation_bounds_of, score_metrics
-    from sb3_dcrl.common.constraint import DatasetConstraint
+    from sb3_dcrl.benchmark.dff_diagnostics import reference_evaluation_set, score_metrics
 
-    constraint = DatasetConstraint(data, action_space=env.action_space, candidate_neighbours=0)
-    evaluation = build_evaluation_set(
-        data, constraint, n_states=states, observation_bounds=observation_bounds_of(env), seed=seed
-    )
+    evaluation = reference_evaluation_set(data, env, n_states=states, seed=seed)[1]
     metrics = score_metrics(model.feasibility, evaluation)
     return {"states": len(evaluation.states), **{k: float(v) for k, v in metrics.items()}}
 
