@@ -236,33 +236,40 @@ def machines_section(results: Sequence[dict[str, Any]]) -> list[str]:
 
 def ood_section(config: ScoresConfig, rows: Sequence[dict[str, Any]]) -> list[str]:
     """The report's lines on the end-of-training out-of-distribution rates, if any run was measured."""
-    if not any(r.get("ood_seeds") for r in rows):
-        return []
-    return [
+    return _measured_section(
+        config,
+        rows,
+        "ood",
+        "ood_seeds",
         "Out-of-distribution rate at the end of training, at dataset states / at the states the policy visits in "
         f"{SUPPORT_EPISODES} episodes: the share of pairs `(s, pi(s))` farther than epsilon from every dataset key "
         "(exact), with one constraint of the package defaults for every algorithm (mean ± std over the measured "
         "seeds; a d3rlpy run is measured where its last checkpoint was kept, `scores --support --peer-python`):",
-        "",
-        markdown_table(config, rows, column="ood"),
-        "",
-    ]
+    )
 
 
 def auroc_section(config: ScoresConfig, rows: Sequence[dict[str, Any]]) -> list[str]:
     """The report's lines on the DFF's AUROC at the end of training, if any run was measured."""
-    if not any(r.get("dff_auroc_seeds") for r in rows):
-        return []
-    return [
+    return _measured_section(
+        config,
+        rows,
+        "auroc",
+        "dff_auroc_seeds",
         "AUROC of the DFF at the end of training: `model.feasibility(s, a)` as an out-of-distribution score on "
         f"`dff-diagnostics`' labelled pairs at {DFF_STATES:,} held dataset states (dataset actions, actions with "
         "noise, states and actions with noise, uniform actions; labelled by exact distance under one constraint of "
         "the package defaults), over all labelled pairs (mean ± std over the measured seeds; the DFF issue asks "
         "0.95 or above; runs measured before this was part of `scores --support` show none):",
-        "",
-        markdown_table(config, rows, column="auroc"),
-        "",
-    ]
+    )
+
+
+def _measured_section(
+    config: ScoresConfig, rows: Sequence[dict[str, Any]], column: str, seeds_key: str, intro: str
+) -> list[str]:
+    """``intro`` and the ``column`` table of :func:`markdown_table`, or nothing when no cell has ``seeds_key``."""
+    if not any(r.get(seeds_key) for r in rows):
+        return []
+    return [intro, "", markdown_table(config, rows, column=column), ""]
 
 
 def hyperparameter_table(config: ScoresConfig) -> str:
