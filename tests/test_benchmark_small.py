@@ -26,6 +26,9 @@ def test_throughput_reports_ratio_fallback_and_memory(tmp_path, pendulum_data, p
     assert run["no_lists_fallback_fraction"] == 1.0  # without lists nothing is certified
     assert run["prefetch_next_skipped_fraction"] == 0.0 and 0.0 <= run["skip_next_skipped_fraction"] <= 1.0
     assert 0.0 <= run["prefetch_extra_skipped_fraction"] <= 1.0  # the lower-bound searches left out
+    # Uncertified policy queries of three critic-only steps of six (policy_delay 2), and of the batch prefetched for
+    # the step after the last.
+    assert 0.0 < run["prefetch_policy_skipped_fraction"] <= 4 / 6
     assert result["rss_mib"]["peak"] >= result["rss_mib"]["start"] > 0
     assert result["init_model"].endswith("init.zip")
 

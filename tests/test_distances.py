@@ -111,3 +111,28 @@ def test_real_and_model_batches_concatenate(model: DCRL_DFG) -> None:
     with pytest.raises(ValueError, match="only some have 'target_values'"):
         concat_batches([real, with_targets])
     assert isinstance(model._draw(8, True), BatchDraw)
+
+
+def test_a_draw_that_leaves_out_the_policy_queries_keeps_their_bounds(pendulum_data, pendulum_env) -> None:
+    """``search_policy=False``: d(s, pi(s)) holds the candidate bound (an upper bound, looser where uncertified),
+    the next-state distances stay exact, and ``search_policy_now`` gives the exact distances and nearest keys."""
+    # The pair's own key as its only candidate: a loose bound, so that leaving the search out shows.
+    lists = {"candidate_neighbours": 0, "neighbour_window": 0, "prefetch": False}
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **lists, **SMALL)
+    draw = model._draw(128, False)._replace(search_policy=False)
+    distances = BatchDistances(model.constraint, lambda n, targets: draw, model.device)
+    batch = distances.next_batch(128)
+    constraint = model.constraint
+    exact, nearest = constraint.query_scaled(batch.observations.numpy(), batch.policy_actions.numpy())
+    bound = batch.policy_distances[:, 0].numpy()
+    assert not batch.policy_searched and distances.timing["policy_skipped"] == 128
+    assert np.all(bound >= exact * (1.0 - 1e-5) - 1e-6) and np.any(bound > exact + 1e-4)
+    bootstrapped = (batch.dones[:, 0] < 0.5).numpy()
+    next_exact = constraint.query_scaled(batch.next_observations.numpy(), batch.dff_next_actions.numpy())[0]
+    np.testing.assert_allclose(batch.next_distances[bootstrapped, 0].numpy(), next_exact[bootstrapped], rtol=1e-5, atol=1e-6)
+
+    searched = distances.search_policy_now(batch)
+    assert searched.policy_searched and distances.timing["policy_searched_late"] == 128
+    np.testing.assert_allclose(searched.policy_distances[:, 0].numpy(), exact, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(constraint.dataset_keys[searched.nearest.numpy()], constraint.dataset_keys[nearest], atol=1e-5)
+    assert distances.search_policy_now(searched) is searched

@@ -220,6 +220,10 @@ def main(args: argparse.Namespace) -> None:
                 shares.setdefault(f"{name}_extra_skipped_fraction", []).append(
                     timing["extra_skipped"] / max(1.0, timing["extra_queries"])
                 )
+                # Policy queries left out because their step does not read d(s, pi(s)) (critic-only steps).
+                shares.setdefault(f"{name}_policy_skipped_fraction", []).append(
+                    timing["policy_skipped"] / max(1.0, timing["steps"] * model.batch_size)
+                )
                 queries = max(1, constraint.refined_count - refined0)
                 shares.setdefault(f"{name}_tree_improved_fraction", []).append(
                     (constraint.tree_improved_count - improved0) / queries

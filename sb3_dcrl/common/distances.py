@@ -40,6 +40,8 @@ TIMING_KEYS = (
     "extra_queries",
     "extra_skipped",
     "extra_searched_late",
+    "policy_skipped",
+    "policy_searched_late",
 )
 
 
@@ -69,6 +71,9 @@ class BatchDraw(NamedTuple):
     #: ``(k, B)``, the smallest DFF member at each extra pair when the draw was made: a query whose cost
     #: cannot exceed it is left out of the search (see :attr:`TrainingBatch.extra_skipped`)
     extra_floor: th.Tensor | None = None
+    #: whether the step reads the exact ``d(s, pi(s))`` and its nearest key; ``False`` leaves the policy queries
+    #: out of the search (see :attr:`TrainingBatch.policy_searched`)
+    search_policy: bool = True
 
 
 class TrainingBatch(NamedTuple):
@@ -106,6 +111,10 @@ class TrainingBatch(NamedTuple):
     extra_actions: th.Tensor | None = None
     #: :attr:`BatchDraw.extra_observations` (``None``: the batch's states)
     extra_observations: th.Tensor | None = None
+    #: whether :attr:`policy_distances` and :attr:`nearest` are exact; ``False`` (a draw with
+    #: :attr:`BatchDraw.search_policy` off): they are the candidate bound ``U >= d(s, pi(s))`` and the candidate
+    #: attaining it, exact only where certified (:meth:`BatchDistances.search_policy_now` makes them exact)
+    policy_searched: bool = True
     #: ``(k, B, 1)``, the extra pairs left out of the search because :attr:`BatchDraw.extra_floor` was at
     #: least the cost of their candidate bound ``U``: their distance holds ``min(U, d_max)``, an upper bound
     #: of the exact one, and a step must search them (:meth:`BatchDistances.search_now`) unless its own DFF
@@ -123,6 +132,8 @@ def concat_batches(batches: Sequence[TrainingBatch]) -> TrainingBatch:
             fields.append(None)
         elif any(value is None for value in values):
             raise ValueError(f"Cannot concatenate batches where only some have '{name}'.")
+        elif isinstance(values[0], bool):
+            fields.append(all(values))
         elif isinstance(values[0], EnsembleValues):
             fields.append(EnsembleValues(*(th.cat(parts) for parts in zip(*values, strict=True))))
         else:
@@ -170,6 +181,9 @@ class BatchDistances:
         self.skip_dominated_next_queries = skip_dominated_next_queries
         self.next_distances = next_distances
         self._step_start = time.perf_counter()
+        #: how many training steps ahead of the current one the batch being drawn serves: 0, or 1 for a batch
+        #: prefetched during the step before its own (a draw reads it to know which step's update it feeds)
+        self.steps_ahead = 0
         self.reset_timing()
 
     def reset_timing(self) -> None:
@@ -177,7 +191,10 @@ class BatchDistances:
         (``candidates``), of the exact search (``compute``, in the worker when prefetching) and of the step
         waiting for it (``wait``), the number of ``steps``, of next-state queries (``next_queries``) and of
         those left out as dominated (``next_skipped``), of extra queries (``extra_queries``), of those left out
-        of the search as dominated (``extra_skipped``) and of those a step searched after all (``extra_searched_late``)."""
+        of the search as dominated (``extra_skipped``) and of those a step searched after all
+        (``extra_searched_late``), of uncertified policy queries left out because their step does not read them
+        (``policy_skipped``) and of those a step searched after all (``policy_searched_late``,
+        :meth:`search_policy_now`)."""
         self.timing: dict[str, float] = dict.fromkeys(TIMING_KEYS, 0.0)
         self._timing_logged = dict(self.timing)
 
@@ -232,6 +249,26 @@ class BatchDistances:
         return th.as_tensor(distance, device=bound.device).reshape(bound.shape)
 
     # ------------------------------------------------------------------------------------------ internals
+    def search_policy_now(self, batch: TrainingBatch) -> TrainingBatch:
+        """``batch`` with the exact ``d(s, pi(s))`` and nearest keys of a batch whose policy queries were left out
+        (:attr:`TrainingBatch.policy_searched` ``False``), searched now within their candidate bounds, as the
+        search would have; counted as waiting. A batch already exact comes back as it is."""
+        if batch.policy_searched:
+            return batch
+        start = time.perf_counter()
+        constraint = self.constraint
+        obs, actions = batch.observations.detach().cpu().numpy(), batch.policy_actions.detach().cpu().numpy()
+        bound = batch.policy_distances[:, 0].detach().cpu().numpy()
+        distance, nearest = constraint.refine(constraint._keys_scaled(obs, actions), bound, batch.nearest.cpu().numpy())
+        self.timing["policy_searched_late"] += len(bound)
+        self.timing["wait"] += time.perf_counter() - start
+        device = batch.policy_distances.device
+        return batch._replace(
+            policy_distances=th.as_tensor(distance, device=device)[:, None],
+            nearest=th.as_tensor(nearest, device=batch.nearest.device),
+            policy_searched=True,
+        )
+
     def _run(self, search: Callable[..., _Distances], *args: Any) -> Future | _Distances:
         return search(*args)
 
@@ -280,8 +317,10 @@ class BatchDistances:
         timing["next_queries"] += n_queries
         timing["next_skipped"] += n_queries - int(searched.sum()) - int(outside.sum())
         timing["candidates"] += time.perf_counter() - start
+        if not draw.search_policy:
+            timing["policy_skipped"] += int((~policy_query.certified).sum())
         args = (policy_query, next_query, outside_query, inside.cpu().numpy(), outside.cpu().numpy(), next_bounds, searched)
-        return (*self._search(*args, extra_query, extra_skip), extra_skipped)
+        return (*self._search(*args, extra_query, extra_skip, search_policy=draw.search_policy), extra_skipped)
 
     def _undominated(
         self, next_dff: th.Tensor, inside: th.Tensor, outside: th.Tensor, next_query: CandidateQuery
@@ -314,8 +353,11 @@ class BatchDistances:
         searched: np.ndarray,
         extra_query: CandidateQuery | None,
         extra_skip: np.ndarray | None = None,
+        search_policy: bool = True,
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None]:
         """Exact ``d(s, pi(s))``, its nearest dataset index, ``d(s', a')`` and the extra distances; timed.
+        ``search_policy=False`` leaves the uncertified policy queries out: they keep their candidate bounds and
+        candidates (the certified ones are exact already).
 
         ``next_bounds`` are the candidate bounds of all in-dataset next states, ``searched`` those of
         them in ``next_query``; the others are dominated and keep their bound (see :meth:`_undominated`).
@@ -327,7 +369,10 @@ class BatchDistances:
         # One search for the policy's and the next states' queries (a call has a fixed cost).
         n_policy = len(policy_query.bound)
         merged = CandidateQuery(*(np.concatenate([p, q]) for p, q in zip(policy_query, next_query, strict=True)))
-        distances, nearest_all = constraint.refine(*merged)
+        skip = None
+        if not search_policy:
+            skip = np.concatenate([~policy_query.certified, np.zeros(len(next_query.bound), dtype=bool)])
+        distances, nearest_all = constraint.refine(*merged, skip=skip)
         d_next = np.zeros(len(inside), dtype=np.float32)
         d_inside = next_bounds.astype(np.float32)
         d_inside[searched] = distances[n_policy:]
@@ -376,6 +421,7 @@ class BatchDistances:
             extra_actions=pending.draw.extra_actions,
             extra_observations=pending.draw.extra_observations,
             extra_skipped=extra_skipped,
+            policy_searched=pending.draw.search_policy,
         )
 
 
@@ -400,7 +446,11 @@ class PrefetchingBatchDistances(BatchDistances):
             self._pending = self._submit(self.draw(batch_size, self.skip_dominated_next_queries))
         current = self._pending
         # Queue the next batch's queries: they run while this step's networks update.
-        self._pending = self._submit(self.draw(batch_size, self.skip_dominated_next_queries))
+        self.steps_ahead = 1
+        try:
+            self._pending = self._submit(self.draw(batch_size, self.skip_dominated_next_queries))
+        finally:
+            self.steps_ahead = 0
         return self._result(current)
 
     def close(self) -> None:

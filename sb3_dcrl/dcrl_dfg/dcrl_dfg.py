@@ -102,6 +102,11 @@ class DCRL_DFG(DFFActorCritic):
         term weighted this many times more there, so that the objective is the same on average: fewer DFF passes
         and searches per step, to trade against the DFF's quality (needs the sampled lower bound; measured:
         docs/dcrl_dfg.md)
+    :param search_policy_every_step: search the exact ``d(s, pi(s))`` and its nearest key at every step. By default
+        (``False``) they are searched for the steps that read them: the actor's (one in ``policy_delay``), and any
+        whose DFF lower bound sits at ``pi(s)``; on the others only the statistics ``train/ood_rate`` and
+        ``train/mean_distance`` would, which are then recorded on the searched steps only. The networks train the
+        same either way (docs/benchmarks.md)
     :param _init_setup_model: build the networks on creation
     """
 
@@ -119,6 +124,7 @@ class DCRL_DFG(DFFActorCritic):
     skip_dominated_lower_bound_queries = True  # the same training either way
     dff_lower_bound_freq = 1
     nn_action_reduction = "sum"
+    search_policy_every_step = False  # the same training either way
     #: arguments a DCRL_DFG without DFF networks (``policy_kwargs`` ``n_feasibility=0``, lambda 0) never reads: it
     #: trains the same whatever their values (a stored run of the scores grid's PRDC ablation outlives their changes)
     dff_only_arguments: ClassVar[tuple[str, ...]] = (
@@ -160,6 +166,7 @@ class DCRL_DFG(DFFActorCritic):
         dff_hinge: bool = True,
         dff_hinge_margin: float = 0.0,
         nn_action_reduction: str = "sum",
+        search_policy_every_step: bool = False,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -203,6 +210,7 @@ class DCRL_DFG(DFFActorCritic):
         self.dff_lower_bound_freq = dff_lower_bound_freq
         self.dff_hinge = dff_hinge
         self.dff_hinge_margin = dff_hinge_margin
+        self.search_policy_every_step = search_policy_every_step
         self._lower_bound_draws = 0
         super().__init__(policy, env, dataset=dataset, _init_setup_model=_init_setup_model, **kwargs)
 
@@ -219,8 +227,23 @@ class DCRL_DFG(DFFActorCritic):
 
     def _draw(self, batch_size: int, with_target_values: bool) -> BatchDraw:
         """The base's batch, plus the sampled lower-bound actions and states, if any (their exact distances are
-        searched with the batch's)."""
-        draw = super()._draw(batch_size, with_target_values)
+        searched with the batch's), and whether its step reads ``d(s, pi(s))`` (:meth:`_reads_policy_distances`)."""
+        draw = self._with_lower_bound(super()._draw(batch_size, with_target_values))
+        return draw._replace(search_policy=self._reads_policy_distances(draw))
+
+    def _reads_policy_distances(self, draw: BatchDraw) -> bool:
+        """Whether the step that ``draw`` serves reads the exact ``d(s, pi(s))`` or its nearest key: an actor step
+        (PRDC's nearest action, the immediate cost, the OOD-rate dual), or one whose DFF lower bound sits at
+        ``pi(s)`` (no sampled lower-bound pairs in the draw)."""
+        if self.search_policy_every_step:
+            return True
+        assert self.batch_distances is not None
+        serves = self._n_updates + self.batch_distances.steps_ahead
+        bound_at_policy = self.trains_dff and draw.extra_actions is None and self.dff_lower_bound_coef > 0.0
+        return serves % self.policy_delay == 0 or bound_at_policy
+
+    def _with_lower_bound(self, draw: BatchDraw) -> BatchDraw:
+        """``draw`` with the sampled lower-bound actions and states, if this batch carries them."""
         if not self.trains_dff:
             return draw  # no DFF, no lower bound
         if max(self.dff_lower_bound_noise, self.dff_lower_bound_uniform, self.dff_lower_bound_state_noise) == 0.0:
@@ -259,6 +282,8 @@ class DCRL_DFG(DFFActorCritic):
                 next_values = self._target_values(batch.next_observations, batch.next_actions, batch.dff_next_actions)
             next_q = next_values.q.min(dim=1, keepdim=True).values
             target_q = batch.rewards + (1.0 - batch.dones) * self.gamma * next_q
+            if self.trains_dff and batch.extra_actions is None and not batch.policy_searched:
+                batch = self.batch_distances.search_policy_now(batch)  # the lower bound at pi(s) reads them
             policy_cost = cost(batch.policy_distances)
             if self.trains_dff:
                 target_f = reachability_target(
@@ -293,8 +318,9 @@ class DCRL_DFG(DFFActorCritic):
         self.critic.optimizer.step()
 
         self._record("train/critic_loss", critic_loss.item())
-        self._record("train/mean_distance", batch.policy_distances.mean().item())
-        self._record("train/ood_rate", (policy_cost > 0).float().mean().item())
+        if batch.policy_searched:  # else candidate bounds, not distances
+            self._record("train/mean_distance", batch.policy_distances.mean().item())
+            self._record("train/ood_rate", (policy_cost > 0).float().mean().item())
 
         # Delayed actor update, then Polyak update of the target networks.
         if self._n_updates % self.policy_delay == 0:
@@ -305,6 +331,8 @@ class DCRL_DFG(DFFActorCritic):
     def _actor_step(self, batch: TrainingBatch) -> None:
         """``-(alpha / mean|Q1|) Q1 + lambda max_j F_j`` at ``pi(s)`` (+ PRDC's term, + the immediate cost), then
         dual ascent on lambda."""
+        assert self.batch_distances is not None
+        batch = self.batch_distances.search_policy_now(batch)  # as it is when its draw knew it serves an actor step
         actions = self.actor(batch.observations)
         if self.trains_dff:
             q1, f_values = self.critic.q1_and_dff(batch.observations, actions)  # Q2 .. Qn take no part

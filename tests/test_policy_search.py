@@ -1,0 +1,54 @@
+"""DCRL_DFG searches d(s, pi(s)) for the steps that read it only; the networks train the same to the bit."""
+
+from __future__ import annotations
+
+import pytest
+
+from sb3_dcrl import DCRL_DFG
+
+SMALL = {"policy_kwargs": {"net_arch": [32, 32]}, "batch_size": 64, "seed": 0}
+STEPS = 60
+
+
+def train(data, env, **kwargs) -> DCRL_DFG:
+    model = DCRL_DFG("MlpPolicy", env, dataset=data, **SMALL, **kwargs)
+    return model.learn(STEPS)
+
+
+@pytest.mark.parametrize("prefetch", [False, True])
+@pytest.mark.parametrize("policy_delay", [2, 3])
+def test_the_policy_queries_of_critic_only_steps_are_left_out(pendulum_data, pendulum_env, prefetch, policy_delay) -> None:
+    """With the sampled lower bound (the default), only actor steps read d(s, pi(s)) and its nearest key: the
+    other steps' policy queries are not searched, no actor step has to search its own late (its draw knew which
+    step it serves, prefetched or not), and the training is bit-identical to searching every step."""
+    from conftest import assert_same_training
+
+    kwargs = {"prefetch": prefetch, "policy_delay": policy_delay}
+    every = train(pendulum_data, pendulum_env, search_policy_every_step=True, **kwargs)
+    needed = train(pendulum_data, pendulum_env, **kwargs)
+    assert_same_training(every, needed, f"prefetch={prefetch}, policy_delay={policy_delay}")
+    critic_only = STEPS - STEPS // policy_delay
+    assert every.nn_timing["policy_skipped"] == 0
+    # Prefetching also searches the batch of the step after the last, dropped when learn() returns.
+    # (Certified queries cost no search: only the others count as left out.)
+    assert 0 < needed.nn_timing["policy_skipped"] <= 64 * (critic_only + 1)
+    assert needed.nn_timing["policy_searched_late"] == 0
+    # The statistics of d(s, pi(s)) come from the searched steps only.
+    assert len(needed._train_stats["train/ood_rate"]) == STEPS // policy_delay
+    assert len(every._train_stats["train/ood_rate"]) == STEPS
+
+
+def test_a_lower_bound_at_the_policy_action_searches_every_step(pendulum_data, pendulum_env) -> None:
+    """Without the sampled lower bound, F(s, pi(s)) >= h(s, pi(s)) reads d(s, pi(s)) at every step."""
+    model = train(pendulum_data, pendulum_env, prefetch=True, dff_lower_bound_noise=0.0, dff_lower_bound_state_noise=0.0)
+    assert model.nn_timing["policy_skipped"] == 0 and model.nn_timing["policy_searched_late"] == 0
+    assert len(model._train_stats["train/ood_rate"]) == STEPS
+
+
+def test_an_actor_step_whose_draw_did_not_search_searches_late(pendulum_data, pendulum_env) -> None:
+    """A draw that leaves out the policy queries of an actor step (here forced) is searched by the step itself."""
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, prefetch=False, **SMALL)
+    model._reads_policy_distances = lambda draw: False  # type: ignore[method-assign]
+    model.learn(10)
+    assert model.nn_timing["policy_searched_late"] == 64 * 5  # the five actor steps of ten
+    assert len(model._train_stats["train/ood_rate"]) == 0
