@@ -29,6 +29,7 @@ def test_throughput_reports_ratio_fallback_and_memory(tmp_path, pendulum_data, p
     # Uncertified policy queries of three critic-only steps of six (policy_delay 2), and of the batch prefetched for
     # the step after the last.
     assert 0.0 < run["prefetch_policy_skipped_fraction"] <= 4 / 6
+    assert 0.0 <= run["prefetch_late_search_share"] <= run["prefetch_nn_blocking_share"]
     assert result["rss_mib"]["peak"] >= result["rss_mib"]["start"] > 0
     assert result["init_model"].endswith("init.zip")
 

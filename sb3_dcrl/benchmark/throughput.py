@@ -220,6 +220,8 @@ def main(args: argparse.Namespace) -> None:
                 shares.setdefault(f"{name}_extra_skipped_fraction", []).append(
                     timing["extra_skipped"] / max(1.0, timing["extra_queries"])
                 )
+                # Searches the step made itself (their pairs no longer dominated), a part of the loop's wait.
+                shares.setdefault(f"{name}_late_search_share", []).append(timing["late"] / timing["step"])
                 # Policy queries left out because their step does not read d(s, pi(s)) (critic-only steps).
                 shares.setdefault(f"{name}_policy_skipped_fraction", []).append(
                     timing["policy_skipped"] / max(1.0, timing["steps"] * model.batch_size)

@@ -42,6 +42,7 @@ TIMING_KEYS = (
     "extra_searched_late",
     "policy_skipped",
     "policy_searched_late",
+    "late",
 )
 
 
@@ -194,7 +195,8 @@ class BatchDistances:
         of the search as dominated (``extra_skipped``) and of those a step searched after all
         (``extra_searched_late``), of uncertified policy queries left out because their step does not read them
         (``policy_skipped``) and of those a step searched after all (``policy_searched_late``,
-        :meth:`search_policy_now`)."""
+        :meth:`search_policy_now`), and the seconds of those late searches in the training loop (``late``, also
+        counted in ``wait``)."""
         self.timing: dict[str, float] = dict.fromkeys(TIMING_KEYS, 0.0)
         self._timing_logged = dict(self.timing)
 
@@ -245,10 +247,11 @@ class BatchDistances:
         bound_np = bound.detach().cpu().numpy().reshape(-1)
         distance, _ = constraint.refine(keys, bound_np, np.zeros(len(bound_np), dtype=np.int64))
         self.timing["extra_searched_late"] += len(bound_np)
-        self.timing["wait"] += time.perf_counter() - start
+        late = time.perf_counter() - start
+        self.timing["wait"] += late
+        self.timing["late"] += late
         return th.as_tensor(distance, device=bound.device).reshape(bound.shape)
 
-    # ------------------------------------------------------------------------------------------ internals
     def search_policy_now(self, batch: TrainingBatch) -> TrainingBatch:
         """``batch`` with the exact ``d(s, pi(s))`` and nearest keys of a batch whose policy queries were left out
         (:attr:`TrainingBatch.policy_searched` ``False``), searched now within their candidate bounds, as the
@@ -261,7 +264,9 @@ class BatchDistances:
         bound = batch.policy_distances[:, 0].detach().cpu().numpy()
         distance, nearest = constraint.refine(constraint._keys_scaled(obs, actions), bound, batch.nearest.cpu().numpy())
         self.timing["policy_searched_late"] += len(bound)
-        self.timing["wait"] += time.perf_counter() - start
+        late = time.perf_counter() - start
+        self.timing["wait"] += late
+        self.timing["late"] += late
         device = batch.policy_distances.device
         return batch._replace(
             policy_distances=th.as_tensor(distance, device=device)[:, None],
@@ -269,6 +274,7 @@ class BatchDistances:
             policy_searched=True,
         )
 
+    # ------------------------------------------------------------------------------------------ internals
     def _run(self, search: Callable[..., _Distances], *args: Any) -> Future | _Distances:
         return search(*args)
 
