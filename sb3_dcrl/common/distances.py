@@ -241,15 +241,9 @@ class BatchDistances:
     def search_now(self, obs: th.Tensor, scaled_actions: th.Tensor, bound: th.Tensor) -> th.Tensor:
         """Exact ``min(d, bound)`` of pairs whose distance is at most ``bound`` or beyond it unneeded (``bound``
         ``min(U, d_max)`` of :attr:`TrainingBatch.extra_skipped` pairs), searched now; counted as waiting."""
-        start = time.perf_counter()
-        constraint = self.constraint
-        keys = constraint._keys_scaled(obs.detach().cpu().numpy(), scaled_actions.detach().cpu().numpy())
         bound_np = bound.detach().cpu().numpy().reshape(-1)
-        distance, _ = constraint.refine(keys, bound_np, np.zeros(len(bound_np), dtype=np.int64))
+        distance, _ = self._search_late(obs, scaled_actions, bound_np, np.zeros(len(bound_np), dtype=np.int64))
         self.timing["extra_searched_late"] += len(bound_np)
-        late = time.perf_counter() - start
-        self.timing["wait"] += late
-        self.timing["late"] += late
         return th.as_tensor(distance, device=bound.device).reshape(bound.shape)
 
     def search_policy_now(self, batch: TrainingBatch) -> TrainingBatch:
@@ -258,15 +252,9 @@ class BatchDistances:
         search would have; counted as waiting. A batch already exact comes back as it is."""
         if batch.policy_searched:
             return batch
-        start = time.perf_counter()
-        constraint = self.constraint
-        obs, actions = batch.observations.detach().cpu().numpy(), batch.policy_actions.detach().cpu().numpy()
         bound = batch.policy_distances[:, 0].detach().cpu().numpy()
-        distance, nearest = constraint.refine(constraint._keys_scaled(obs, actions), bound, batch.nearest.cpu().numpy())
+        distance, nearest = self._search_late(batch.observations, batch.policy_actions, bound, batch.nearest.cpu().numpy())
         self.timing["policy_searched_late"] += len(bound)
-        late = time.perf_counter() - start
-        self.timing["wait"] += late
-        self.timing["late"] += late
         device = batch.policy_distances.device
         return batch._replace(
             policy_distances=th.as_tensor(distance, device=device)[:, None],
@@ -275,6 +263,20 @@ class BatchDistances:
         )
 
     # ------------------------------------------------------------------------------------------ internals
+    def _search_late(
+        self, obs: th.Tensor, scaled_actions: th.Tensor, bound: np.ndarray, nearest: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The exact search within ``bound`` of pairs a step searches itself, in the training loop (``late``,
+        counted as waiting as well)."""
+        start = time.perf_counter()
+        constraint = self.constraint
+        keys = constraint._keys_scaled(obs.detach().cpu().numpy(), scaled_actions.detach().cpu().numpy())
+        found = constraint.refine(keys, bound, nearest)
+        late = time.perf_counter() - start
+        self.timing["wait"] += late
+        self.timing["late"] += late
+        return found
+
     def _run(self, search: Callable[..., _Distances], *args: Any) -> Future | _Distances:
         return search(*args)
 
@@ -323,10 +325,12 @@ class BatchDistances:
         timing["next_queries"] += n_queries
         timing["next_skipped"] += n_queries - int(searched.sum()) - int(outside.sum())
         timing["candidates"] += time.perf_counter() - start
-        if not draw.search_policy:
-            timing["policy_skipped"] += int((~policy_query.certified).sum())
+        # A step that does not read d(s, pi(s)) leaves its uncertified policy queries out of the search.
+        policy_skip = None if draw.search_policy else ~policy_query.certified
+        if policy_skip is not None:
+            timing["policy_skipped"] += int(policy_skip.sum())
         args = (policy_query, next_query, outside_query, inside.cpu().numpy(), outside.cpu().numpy(), next_bounds, searched)
-        return (*self._search(*args, extra_query, extra_skip, search_policy=draw.search_policy), extra_skipped)
+        return (*self._search(*args, extra_query, extra_skip, policy_skip), extra_skipped)
 
     def _undominated(
         self, next_dff: th.Tensor, inside: th.Tensor, outside: th.Tensor, next_query: CandidateQuery
@@ -359,11 +363,10 @@ class BatchDistances:
         searched: np.ndarray,
         extra_query: CandidateQuery | None,
         extra_skip: np.ndarray | None = None,
-        search_policy: bool = True,
+        policy_skip: np.ndarray | None = None,
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None]:
         """Exact ``d(s, pi(s))``, its nearest dataset index, ``d(s', a')`` and the extra distances; timed.
-        ``search_policy=False`` leaves the uncertified policy queries out: they keep their candidate bounds and
-        candidates (the certified ones are exact already).
+        The policy queries in ``policy_skip`` are left out: they keep their candidate bounds and candidates.
 
         ``next_bounds`` are the candidate bounds of all in-dataset next states, ``searched`` those of
         them in ``next_query``; the others are dominated and keep their bound (see :meth:`_undominated`).
@@ -376,8 +379,8 @@ class BatchDistances:
         n_policy = len(policy_query.bound)
         merged = CandidateQuery(*(np.concatenate([p, q]) for p, q in zip(policy_query, next_query, strict=True)))
         skip = None
-        if not search_policy:
-            skip = np.concatenate([~policy_query.certified, np.zeros(len(next_query.bound), dtype=bool)])
+        if policy_skip is not None:
+            skip = np.concatenate([policy_skip, np.zeros(len(next_query.bound), dtype=bool)])
         distances, nearest_all = constraint.refine(*merged, skip=skip)
         d_next = np.zeros(len(inside), dtype=np.float32)
         d_inside = next_bounds.astype(np.float32)

@@ -239,8 +239,11 @@ class DCRL_DFG(DFFActorCritic):
             return True
         assert self.batch_distances is not None
         serves = self._n_updates + self.batch_distances.steps_ahead
-        bound_at_policy = self.trains_dff and draw.extra_actions is None and self.dff_lower_bound_coef > 0.0
-        return serves % self.policy_delay == 0 or bound_at_policy
+        return serves % self.policy_delay == 0 or self._lower_bound_at_policy(draw.extra_actions)
+
+    def _lower_bound_at_policy(self, extra_actions: th.Tensor | None) -> bool:
+        """Whether a batch with these sampled lower-bound actions enforces ``F >= h`` at ``pi(s)`` itself."""
+        return self.trains_dff and extra_actions is None and self.dff_lower_bound_coef > 0.0
 
     def _with_lower_bound(self, draw: BatchDraw) -> BatchDraw:
         """``draw`` with the sampled lower-bound actions and states, if this batch carries them."""
@@ -282,7 +285,7 @@ class DCRL_DFG(DFFActorCritic):
                 next_values = self._target_values(batch.next_observations, batch.next_actions, batch.dff_next_actions)
             next_q = next_values.q.min(dim=1, keepdim=True).values
             target_q = batch.rewards + (1.0 - batch.dones) * self.gamma * next_q
-            if self.trains_dff and batch.extra_actions is None and not batch.policy_searched:
+            if self._lower_bound_at_policy(batch.extra_actions):
                 batch = self.batch_distances.search_policy_now(batch)  # the lower bound at pi(s) reads them
             policy_cost = cost(batch.policy_distances)
             if self.trains_dff:
