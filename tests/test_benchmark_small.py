@@ -30,6 +30,10 @@ def test_throughput_reports_ratio_fallback_and_memory(tmp_path, pendulum_data, p
     # the step after the last.
     assert 0.0 < run["prefetch_policy_skipped_fraction"] <= 4 / 6
     assert 0.0 <= run["prefetch_late_search_share"] <= run["prefetch_nn_blocking_share"]
+    # The search a step in ms, and the step 0.5x TD3 allows: both from the same rounds as the steps/s.
+    step_ms = 1000.0 / run["prefetch_steps_per_s"]
+    assert 0.0 < run["prefetch_search_ms_per_step"] <= 1.5 * run["prefetch_nn_compute_share"] * step_ms + 1e-6
+    assert run["half_td3_step_ms"] == 2000.0 / run["td3_steps_per_s"]
     assert result["rss_mib"]["peak"] >= result["rss_mib"]["start"] > 0
     assert result["init_model"].endswith("init.zip")
 

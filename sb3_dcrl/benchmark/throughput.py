@@ -212,6 +212,10 @@ def main(args: argparse.Namespace) -> None:
                 assert distances is not None
                 shares.setdefault(f"{name}_nn_blocking_share", []).append(distances.blocking_seconds(timing) / timing["step"])
                 shares.setdefault(f"{name}_nn_compute_share", []).append(distances.nn_seconds(timing) / timing["step"])
+                # The same search in milliseconds a step: unlike the shares, it compares across machines.
+                shares.setdefault(f"{name}_search_ms_per_step", []).append(
+                    1000.0 * distances.nn_seconds(timing) / max(1.0, timing["steps"])
+                )
                 # Next-state searches left out because their cost could not change the DFF target.
                 shares.setdefault(f"{name}_next_skipped_fraction", []).append(
                     timing["next_skipped"] / max(1.0, timing["next_queries"])
@@ -239,6 +243,8 @@ def main(args: argparse.Namespace) -> None:
             run[f"{name}_steps_per_s"] = float(np.mean(values))
         for name in variants:
             run[f"{name}_ratio_to_td3"] = run[f"{name}_steps_per_s"] / run["td3_steps_per_s"]
+        # The whole step that the 0.5x SB3 TD3 allows, to hold the search a step against.
+        run["half_td3_step_ms"] = 2000.0 / run["td3_steps_per_s"]
         results["runs"][f"threads={threads}"] = run
         print(f"torch threads {threads}: " + ", ".join(f"{k} {v:.3g}" for k, v in run.items()))
     results["rss_mib"]["peak"] = rss_mib("VmHWM")
