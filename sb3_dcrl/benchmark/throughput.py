@@ -210,12 +210,11 @@ def main(args: argparse.Namespace) -> None:
                     continue  # DCRL_DFI's own training loop does not fill the step timing
                 distances = model.batch_distances
                 assert distances is not None
+                nn_seconds = distances.nn_seconds(timing)
                 shares.setdefault(f"{name}_nn_blocking_share", []).append(distances.blocking_seconds(timing) / timing["step"])
-                shares.setdefault(f"{name}_nn_compute_share", []).append(distances.nn_seconds(timing) / timing["step"])
+                shares.setdefault(f"{name}_nn_compute_share", []).append(nn_seconds / timing["step"])
                 # The same search in milliseconds a step: unlike the shares, it compares across machines.
-                shares.setdefault(f"{name}_search_ms_per_step", []).append(
-                    1000.0 * distances.nn_seconds(timing) / max(1.0, timing["steps"])
-                )
+                shares.setdefault(f"{name}_search_ms_per_step", []).append(1000.0 * nn_seconds / max(1.0, timing["steps"]))
                 # Next-state searches left out because their cost could not change the DFF target.
                 shares.setdefault(f"{name}_next_skipped_fraction", []).append(
                     timing["next_skipped"] / max(1.0, timing["next_queries"])
