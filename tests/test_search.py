@@ -1,4 +1,5 @@
-"""The certified brute-force search against the definition (float64 distances to every point)."""
+"""The exact searches against the definition (float64 distances to every point): the certified brute-force
+scan and the KD-tree over keys in leaf order."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import pytest
 import torch as th
 
 from sb3_dcrl.common.constraint import AUTO_BRUTE_FORCE_MIN_KEY_DIM, DatasetConstraint
-from sb3_dcrl.common.search import BruteForceIndex
+from sb3_dcrl.common.search import BruteForceIndex, LeafOrderKDTree, leaf_order
 from sb3_dcrl.datasets import OfflineDataset
 
 
@@ -152,3 +153,42 @@ def test_the_torch_search_gives_the_kdtree_answers() -> None:
         torch_search.distance(queries, actions), kdtree.distance(queries, actions), rtol=1e-5, atol=1e-6
     )
     assert torch_search.epsilon == pytest.approx(kdtree.epsilon, rel=1e-5)
+
+
+def test_leaf_order_is_a_permutation_that_sorts_a_line() -> None:
+    rng = np.random.default_rng(0)
+    line = rng.normal(size=(1000, 1)).astype(np.float32)
+    order = leaf_order(line, leaf_size=1)
+    # Halving at the median down to single points lists a line left to right.
+    np.testing.assert_array_equal(line[order, 0], np.sort(line[:, 0]))
+    points = rng.normal(size=(999, 5)).astype(np.float32)
+    for leaf_size in (1, 8, 2000):
+        np.testing.assert_array_equal(np.sort(leaf_order(points, leaf_size)), np.arange(999))
+    # Cells of 8: each lies on its side of the first split, along the widest coordinate.
+    order = leaf_order(points, leaf_size=8)
+    widest = int(np.argmax(np.ptp(points, axis=0)))
+    assert points[order[:499], widest].max() <= points[order[499:], widest].min()
+    with pytest.raises(ValueError, match="leaf_size"):
+        leaf_order(points, leaf_size=0)
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_the_leaf_order_tree_answers_in_the_data_indices(k: int) -> None:
+    rng = np.random.default_rng(k)
+    data = np.cumsum(rng.normal(0, 0.3, (3000, 6)), axis=0).astype(np.float32)
+    queries = (data[rng.integers(0, 3000, 200)] + rng.normal(0, 0.5, (200, 6))).astype(np.float32)
+    tree = LeafOrderKDTree(data, leafsize=4)
+    assert not np.array_equal(tree.order, np.arange(3000))  # the layout did change
+    np.testing.assert_array_equal(tree.rank[tree.order], np.arange(3000))
+    dist, idx = tree.query(queries, k=k)
+    all_dist = reference(data, queries)
+    expected = np.sort(all_dist, axis=1)[:, :k]
+    np.testing.assert_allclose(dist.reshape(200, k), expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.take_along_axis(all_dist, idx.reshape(200, k), axis=1), expected, rtol=1e-5, atol=1e-5)
+    # Beyond the bound: distance inf and index N, as pykdtree answers.
+    bound = float(np.median(expected[:, 0]))
+    dist, idx = tree.query(queries, k=1, distance_upper_bound=bound)
+    far = expected[:, 0] > bound * (1 + 1e-5)
+    assert far.any() and (~far).any()
+    assert np.all(np.isinf(dist[far])) and np.all(idx[far] == 3000)
+    np.testing.assert_allclose(all_dist[~far, idx[~far]], expected[~far, 0], rtol=1e-5)

@@ -28,9 +28,8 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from pykdtree.kdtree import KDTree
 
-from sb3_dcrl.common.search import BruteForceIndex
+from sb3_dcrl.common.search import BruteForceIndex, LeafOrderKDTree
 from sb3_dcrl.datasets.offline import OfflineDataset
 
 CostKind = Literal["value", "binary"]
@@ -120,8 +119,9 @@ class DatasetConstraint:
     :param seed: seed of the calibration's subsample
     :param leafsize: leaf size of the KD-tree
     :param search: the exact search of :meth:`query` and of the uncertified training queries: ``"kdtree"``
-        (pykdtree), ``"brute"`` (a certified full scan by matrix products, faster for keys of many
-        dimensions, :class:`~sb3_dcrl.common.search.BruteForceIndex`), ``"torch"`` (that scan with the keys on
+        (pykdtree over a copy of the keys in leaf order, :class:`~sb3_dcrl.common.search.LeafOrderKDTree`),
+        ``"brute"`` (a certified full scan by matrix products, faster for keys of many dimensions,
+        :class:`~sb3_dcrl.common.search.BruteForceIndex`), ``"torch"`` (that scan with the keys on
         ``search_device``, e.g. the training GPU) or ``"auto"`` (``"brute"`` above
         :data:`AUTO_BRUTE_FORCE_MIN_KEY_DIM` key dimensions, else ``"kdtree"``); all are exact
     :param search_device: the device of ``search="torch"`` (default the CPU)
@@ -199,9 +199,10 @@ class DatasetConstraint:
         self.search: SearchKind = search
         #: the device of the full scan (the CPU unless ``search="torch"``)
         self.search_device = th.device(search_device) if search == "torch" else th.device("cpu")
-        #: the exact nearest-neighbour index over :attr:`dataset_keys` (same ``query`` call either way)
-        self.tree: KDTree | BruteForceIndex = (
-            KDTree(self.dataset_keys, leafsize=leafsize)
+        #: the exact nearest-neighbour index over :attr:`dataset_keys` (same ``query`` call either way); the
+        #: KD-tree holds the keys in leaf order, a second copy (same answers, faster: docs/constraint.md)
+        self.tree: LeafOrderKDTree | BruteForceIndex = (
+            LeafOrderKDTree(self.dataset_keys, leafsize=leafsize)
             if search == "kdtree"
             else BruteForceIndex(self.dataset_keys, device=self.search_device)
         )
@@ -256,7 +257,9 @@ class DatasetConstraint:
         states = np.ascontiguousarray(self.dataset_keys[:, : self.obs_dim])
         # The full scan builds the lists in N^2 work: on an accelerator, or where asked for on the CPU.
         scan = self.search == "brute" or (self.search == "torch" and self.search_device.type != "cpu")
-        state_tree = BruteForceIndex(states, device=self.search_device) if scan else KDTree(states, leafsize=leafsize)
+        state_tree = BruteForceIndex(states, device=self.search_device) if scan else LeafOrderKDTree(states, leafsize)
+        # Queries in the tree's leaf order: consecutive queries read the same leaves (same answers, faster).
+        query_order = state_tree.order if isinstance(state_tree, LeafOrderKDTree) else np.arange(n)
         index = np.empty((n, k), dtype=np.int32)
         radius = np.empty(n, dtype=np.float32)
         if scan:
@@ -267,11 +270,12 @@ class DatasetConstraint:
 
             chunks = tqdm(chunks, desc=f"candidate lists (K={k})", unit="chunk", leave=False)
         for lo in chunks:
-            dist, idx = state_tree.query(states[lo : lo + chunk], k=k)
+            rows = query_order[lo : lo + chunk]
+            dist, idx = state_tree.query(states[rows], k=k)
             dist, idx = dist.reshape(-1, k), idx.reshape(-1, k)
-            index[lo : lo + chunk] = idx
+            index[rows] = idx
             # With K = N no key lies outside the list: every bound is certified.
-            radius[lo : lo + chunk] = np.inf if k == n else dist[:, -1]
+            radius[rows] = np.inf if k == n else dist[:, -1]
         self.neighbour_index, self.neighbour_radius = index, radius
         self.setup_seconds = time.perf_counter() - start
 
@@ -468,6 +472,9 @@ class DatasetConstraint:
         for group in np.array_split(order, max(1, min(bound_groups, len(order)))):
             if len(group) == 0:
                 continue
+            if isinstance(self.tree, LeafOrderKDTree):
+                # Near queries one after another, by the tree position of their candidate (same answers, faster).
+                group = group[np.argsort(self.tree.rank[nearest[group]], kind="stable")]
             # The margin covers float32 rounding between the two computations of a distance.
             upper = float(bound[group].max()) * (1.0 + 1e-6) + 1e-12
             if upper <= 1e-12:
@@ -506,6 +513,8 @@ class DatasetConstraint:
             raise ValueError("epsilon calibration needs at least 2 dataset pairs; pass epsilon explicitly.")
         rng = np.random.default_rng(seed)
         sample = rng.choice(n, size=min(n, n_samples), replace=False) if n > n_samples else np.arange(n)
+        if isinstance(self.tree, LeafOrderKDTree):
+            sample = sample[np.argsort(self.tree.rank[sample])]  # near queries one after another (faster)
         dist, _ = self.tree.query(np.ascontiguousarray(self.dataset_keys[sample]), k=2)
         loo = dist[:, 1].astype(np.float64)
         return float(np.percentile(loo, self.epsilon_percentile))

@@ -1,4 +1,11 @@
-"""Exact brute-force nearest-neighbour search for keys of many dimensions, with the KD-tree's interface.
+"""Exact nearest-neighbour searches with pykdtree's interface: a KD-tree over keys stored in leaf order, and a
+brute-force scan for keys of many dimensions.
+
+:class:`LeafOrderKDTree` is pykdtree's KD-tree over a copy of the keys permuted so that the points of a leaf,
+and of neighbouring leaves, lie next to each other in memory (:func:`leaf_order`): the tree reads its leaves'
+points through an index, and in the dataset's own order those reads land all over a large array. The answers
+are the same; on the walker2d 1M file (23-d keys) a training step's searches took about half the time
+(docs/benchmarks.md).
 
 A KD-tree prunes well in the 14-23 dimensions of the locomotion keys, but for the 59 of Go1's
 (47 state + 12 action) its search visits most of the tree: measured on a Go1 dataset, 3.5 s for 256
@@ -43,6 +50,69 @@ def matmul_unit_roundoff(device: th.device) -> float:
     if precision == "high" or (device.type == "cuda" and th.backends.cuda.matmul.allow_tf32):
         return 2.0**-11
     return _UNIT_ROUNDOFF
+
+
+def leaf_order(points: np.ndarray, leaf_size: int = 8) -> np.ndarray:
+    """A permutation of ``points`` (``(N, D)``) that keeps the cells of a KD partition contiguous.
+
+    Cells are split in halves at the median of their widest coordinate until they hold at most ``leaf_size``
+    points; the permutation lists the cells left to right. The order of the points inside a cell is left as it is.
+
+    :param points: the points to order
+    :param leaf_size: cells of at most this many points are not split further
+    :return: ``(N,)`` int64 indices into ``points``
+    """
+    if leaf_size < 1:
+        raise ValueError(f"leaf_size must be >= 1, got {leaf_size}.")
+    order = np.arange(len(points))
+    cells = [(0, len(points))]
+    while cells:
+        lo, hi = cells.pop()
+        if hi - lo <= leaf_size:
+            continue
+        members = order[lo:hi]
+        cell = points[members]
+        widest = int(np.argmax(cell.max(axis=0) - cell.min(axis=0)))
+        half = (hi - lo) // 2
+        order[lo:hi] = members[np.argpartition(cell[:, widest], half)]
+        cells += [(lo, lo + half), (lo + half, hi)]
+    return order
+
+
+class LeafOrderKDTree:
+    """pykdtree's ``KDTree`` over ``data`` stored in :func:`leaf_order`, answering in ``data``'s indices.
+
+    Same call as ``KDTree.query``; a neighbour farther than ``distance_upper_bound`` comes back as distance ``inf``
+    and index ``N``, as there. The tree holds a permuted copy of ``data`` (``N * D`` float32 more memory).
+
+    :param data: the points to search, ``(N, D)``
+    :param leafsize: leaf size of the KD-tree
+    :param order_leaf_size: cell size of the permutation (:func:`leaf_order`)
+    """
+
+    def __init__(self, data: np.ndarray, leafsize: int = 16, order_leaf_size: int = 8) -> None:
+        from pykdtree.kdtree import KDTree
+
+        data = np.asarray(data, dtype=np.float32)
+        if data.ndim != 2 or len(data) == 0:
+            raise ValueError(f"data must be a non-empty (N, D) array, got shape {data.shape}.")
+        self.n, self.dim = data.shape
+        #: ``order[j]`` is the index in ``data`` of the tree's ``j``-th point
+        self.order = leaf_order(data, order_leaf_size)
+        #: ``rank[i]`` is the tree position of ``data[i]``: queries sorted by it read nearby memory one after another
+        self.rank = np.empty(self.n, dtype=np.int64)
+        self.rank[self.order] = np.arange(self.n)
+        self._tree = KDTree(np.ascontiguousarray(data[self.order]), leafsize=leafsize)
+
+    def query(
+        self, query_pts: np.ndarray, k: int = 1, distance_upper_bound: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Exact ``k`` nearest data points of each query: ``(distances, indices into data)``."""
+        dist, index = self._tree.query(query_pts, k=k, distance_upper_bound=distance_upper_bound)
+        found = index < self.n
+        index = index.astype(np.int64)  # pykdtree answers uint32 for small trees
+        index[found] = self.order[index[found]]
+        return dist, index
 
 
 class BruteForceIndex:
