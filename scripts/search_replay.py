@@ -49,7 +49,7 @@ def record(args: argparse.Namespace) -> None:
     refine = DatasetConstraint.refine
 
     def recorded(self, query_keys, bound, nearest, certified=None, bound_groups=1, clip=None, skip=None):  # type: ignore[no-untyped-def]
-        copy = {"keys": query_keys, "bound": bound, "certified": certified, "clip": clip, "skip": skip}
+        copy = {"keys": query_keys, "bound": bound, "nearest": nearest, "certified": certified, "clip": clip, "skip": skip}
         calls.append({k: np.array(v) if isinstance(v, np.ndarray) else v for k, v in copy.items()})
         return refine(self, query_keys, bound, nearest, certified, bound_groups, clip, skip)
 
@@ -76,11 +76,14 @@ def replay(args: argparse.Namespace) -> None:
     from pykdtree.kdtree import KDTree
     from scipy.spatial import cKDTree
 
+    from sb3_dcrl.common.search import LeafOrderKDTree
+
     with open(args.calls, "rb") as file:
         recorded = pickle.load(file)
     calls, batch = recorded["calls"], recorded["batch_size"]
     keys = np.load(f"{args.calls}.keys.npy")
     tree, scipy_tree = KDTree(keys, leafsize=16), cKDTree(keys, leafsize=16)
+    leaf_tree = LeafOrderKDTree(keys, leafsize=16)
     # The merged call of a step holds the policy queries first, then the next states'; the clipped one the extra.
     steps = sum(1 for call in calls if call["clip"] is None)
     families: dict[str, dict[str, int]] = {}
@@ -122,15 +125,33 @@ def replay(args: argparse.Namespace) -> None:
     def scipy_one_call(queries: np.ndarray, bound: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return scipy_tree.query(queries, k=1, distance_upper_bound=float(bound.max()) * (1 + 1e-6) + 1e-12)
 
-    strategies: dict[str, Search] = {"pykdtree, one call (the package's)": pykdtree_groups(1)}
+    strategies: dict[str, Search] = {"pykdtree, one call (the package's before the leaf order)": pykdtree_groups(1)}
     strategies.update({f"pykdtree, {g} calls by bound": pykdtree_groups(g) for g in (2, 4, 8, 16)})
     strategies["pykdtree, one call per query"] = pykdtree_groups(10**9)
     strategies["scipy cKDTree, one call"] = scipy_one_call
-    work = []
+
+    def leaf_order(by_candidate: bool) -> Search:
+        def search(queries: np.ndarray, bound: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            upper = float(bound.max()) * (1 + 1e-6) + 1e-12
+            if not by_candidate:
+                return leaf_tree.query(queries, k=1, distance_upper_bound=upper)
+            order = np.argsort(leaf_tree.rank[candidates[id(queries)]], kind="stable")
+            dist, index = np.empty(len(bound)), np.empty(len(bound), dtype=np.int64)
+            dist[order], index[order] = leaf_tree.query(queries[order], k=1, distance_upper_bound=upper)
+            return dist, index
+
+        return search
+
+    strategies["pykdtree over the keys in leaf order, one call"] = leaf_order(False)
+    if all("nearest" in call for call in calls):  # recordings before the leaf order have no candidates
+        strategies["the same, queries sorted by their candidate's leaf (the package's)"] = leaf_order(True)
+    work, candidates = [], {}
     for call in calls:
         todo, bound = searched(call)
         if len(todo):
             work.append((np.ascontiguousarray(call["keys"][todo]), bound[todo].astype(np.float64)))
+            if "nearest" in call:
+                candidates[id(work[-1][0])] = call["nearest"][todo]
     exact = [tree.query(queries, k=1)[0] for queries, _ in work]
     seconds = dict.fromkeys(strategies, 0.0)
     for round_ in range(args.rounds):
