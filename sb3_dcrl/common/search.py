@@ -4,7 +4,7 @@ brute-force scan for keys of many dimensions.
 :class:`LeafOrderKDTree` is pykdtree's KD-tree over a copy of the keys permuted so that the points of a leaf,
 and of neighbouring leaves, lie next to each other in memory (:func:`leaf_order`): the tree reads its leaves'
 points through an index, and in the dataset's own order those reads land all over a large array. The answers
-are the same; on the walker2d 1M file (23-d keys) a training step's searches took about half the time
+are the same; on the 1M walker2d and hopper files a training step's searches took a third and a fifth less time
 (docs/benchmarks.md).
 
 A KD-tree prunes well in the 14-23 dimensions of the locomotion keys, but for the 59 of Go1's
