@@ -192,3 +192,10 @@ def test_the_leaf_order_tree_answers_in_the_data_indices(k: int) -> None:
     assert far.any() and (~far).any()
     assert np.all(np.isinf(dist[far])) and np.all(idx[far] == 3000)
     np.testing.assert_allclose(all_dist[~far, idx[~far]], expected[~far, 0], rtol=1e-5)
+
+
+@pytest.mark.parametrize("index", [BruteForceIndex, LeafOrderKDTree])
+@pytest.mark.parametrize("shape", [(0, 3), (5,)])
+def test_both_indices_refuse_empty_or_flat_data(index: type, shape: tuple[int, ...]) -> None:
+    with pytest.raises(ValueError, match=r"non-empty \(N, D\) array"):
+        index(np.zeros(shape, dtype=np.float32))

@@ -52,6 +52,14 @@ def matmul_unit_roundoff(device: th.device) -> float:
     return _UNIT_ROUNDOFF
 
 
+def _as_points(data: np.ndarray) -> np.ndarray:
+    """``data`` as a contiguous float32 ``(N, D)`` array (a view when it already is one); raises when empty or not 2-d."""
+    points = np.ascontiguousarray(data, dtype=np.float32)
+    if points.ndim != 2 or len(points) == 0:
+        raise ValueError(f"data must be a non-empty (N, D) array, got shape {points.shape}.")
+    return points
+
+
 def leaf_order(points: np.ndarray, leaf_size: int = 8) -> np.ndarray:
     """A permutation of ``points`` (``(N, D)``) that keeps the cells of a KD partition contiguous.
 
@@ -93,9 +101,7 @@ class LeafOrderKDTree:
     def __init__(self, data: np.ndarray, leafsize: int = 16, order_leaf_size: int = 8) -> None:
         from pykdtree.kdtree import KDTree
 
-        data = np.asarray(data, dtype=np.float32)
-        if data.ndim != 2 or len(data) == 0:
-            raise ValueError(f"data must be a non-empty (N, D) array, got shape {data.shape}.")
+        data = _as_points(data)
         self.n, self.dim = data.shape
         #: ``order[j]`` is the index in ``data`` of the tree's ``j``-th point
         self.order = leaf_order(data, order_leaf_size)
@@ -137,9 +143,7 @@ class BruteForceIndex:
         extra_candidates: int = 8,
         device: th.device | str = "cpu",
     ) -> None:
-        data = np.ascontiguousarray(data, dtype=np.float32)
-        if data.ndim != 2 or len(data) == 0:
-            raise ValueError(f"data must be a non-empty (N, D) array, got shape {data.shape}.")
+        data = _as_points(data)
         self.n, self.dim = data.shape
         self.chunk_size = int(chunk_size)
         self.query_block = int(query_block)
