@@ -110,6 +110,45 @@ def test_seeding_makes_runs_identical(pendulum_data, pendulum_env, prefetch: boo
         th.testing.assert_close(a, b, rtol=0, atol=0)
 
 
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {},  # the defaults: the sampled lower bound, policy_delay 2
+        {"policy_delay": 3, "dff_lower_bound_freq": 2, "skip_dominated_next_queries": True},
+        {"lambda_init": 0.0, "policy_kwargs": {"net_arch": [32, 32], "n_feasibility": 0}},  # the PRDC ablation
+    ],
+)
+def test_drawing_in_the_worker_trains_the_same(pendulum_data, pendulum_env, kwargs) -> None:
+    """prefetch_draw: the next batch drawn in the worker (its target members at s' there too, after steps with no
+    Polyak update) gives the same networks to the bit as the draw in the training loop."""
+    runs = {}
+    for in_worker in (True, False):
+        model = DCRL_DFG(
+            "MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, prefetch_draw=in_worker, **{**SMALL, **kwargs}
+        )
+        assert model.batch_distances is not None and model.batch_distances.draws_in_worker is in_worker
+        drawn_with_targets = []
+        draw = model._draw
+
+        def counting_draw(batch_size: int, with_target_values: bool, draw=draw, seen=drawn_with_targets):
+            result = draw(batch_size, with_target_values)
+            seen.append(result.target_values is not None)
+            return result
+
+        model.batch_distances.draw = counting_draw
+        model.learn(90)
+        runs[in_worker] = (th.cat([p.detach().flatten() for p in model.policy.parameters()]), drawn_with_targets)
+    assert th.equal(runs[True][0], runs[False][0])
+    delay = kwargs.get("policy_delay", 2)
+    in_worker_targets, inline_targets = runs[True][1], runs[False][1]
+    if kwargs.get("skip_dominated_next_queries"):
+        assert all(inline_targets) and all(in_worker_targets)
+    else:
+        # Draw i + 1 serves step i + 1 and is made during step i (1-based): ahead only after a step with no update.
+        assert not any(inline_targets)
+        assert in_worker_targets == [False] + [step % delay != 0 for step in range(1, len(in_worker_targets))]
+
+
 def test_dual_ascent_and_prdc_ablation(pendulum_data, pendulum_env) -> None:
     model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, lambda_init=0.5, lambda_lr=0.1, **SMALL)
     model.learn(20)

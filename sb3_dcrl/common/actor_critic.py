@@ -179,10 +179,19 @@ class DFFActorCritic(OfflineAlgorithm):
         #: the epsilon in use (calibrated when ``epsilon=None``); saved with the model
         self.epsilon_ = constraint.epsilon
         self._end_training()
-        distances_class = PrefetchingBatchDistances if self.prefetch else BatchDistances
-        self.batch_distances = distances_class(
-            constraint, self._draw, self.device, self.skip_dominated_next_queries, next_distances=self.trains_dff
-        )
+        args = (constraint, self._draw, self.device, self.skip_dominated_next_queries)
+        if self.prefetch:
+            self.batch_distances = PrefetchingBatchDistances(
+                *args, next_distances=self.trains_dff, draw_in_worker=self._draws_in_worker()
+            )
+        else:
+            self.batch_distances = BatchDistances(*args, next_distances=self.trains_dff)
+
+    def _draws_in_worker(self) -> bool:
+        """Whether a prefetching model draws its next batch in the worker thread too (see
+        :class:`~sb3_dcrl.common.distances.PrefetchingBatchDistances`): only where the training step draws no
+        random numbers of torch's global generator while the worker draws; here, never."""
+        return False
 
     @property
     def trains_dff(self) -> bool:
@@ -250,9 +259,18 @@ class DFFActorCritic(OfflineAlgorithm):
         samples = self.replay_buffer.sample(batch_size)
         actions = self._step_actions(samples.observations, samples.next_observations)
         target_values = None
-        if with_target_values:
+        if with_target_values or self._target_values_ahead():
             target_values = self._target_values(samples.next_observations, actions.next, actions.dff_next)
         return BatchDraw(samples, actions, target_values)
+
+    def _target_values_ahead(self) -> bool:
+        """Whether a draw in the worker for the next step computes that step's target members at ``s'`` there:
+        when the current step makes no Polyak update (``_n_updates`` not a multiple of ``policy_delay``), the
+        target networks stay as they are until the next step reads them, so the values are the same."""
+        distances = self.batch_distances
+        if distances is None or not distances.draws_in_worker or distances.steps_ahead != 1:
+            return False
+        return self._n_updates % self.policy_delay != 0
 
     def _step_actions(self, obs: th.Tensor, next_obs: th.Tensor) -> StepActions:
         """Without gradients: ``pi(s)``, the TD3 target action ``clip(pi_target(s') + clip(noise, -c, c), -1, 1)``

@@ -4,7 +4,7 @@ A training step needs, at its batch, the exact distance ``d(s, pi(s))`` with its
 and ``d(s', a')`` at the DFF's next action. :class:`BatchDistances` computes them when the step asks;
 :class:`PrefetchingBatchDistances` queues the next batch's candidate bounds and searches in a worker thread
 while the networks update (its actions are then those of the networks one update earlier; the distances
-are exact for them). Both bound every query by its candidates on the training device first
+are exact for them), and can draw that batch there too (``draw_in_worker``: the same training to the bit). Both bound every query by its candidates on the training device first
 (:meth:`~sb3_dcrl.common.constraint.DatasetConstraint.candidate_bounds`), can leave out the next-state
 searches whose cost cannot change the DFF target, and count the time spent (:attr:`BatchDistances.timing`).
 """
@@ -151,7 +151,7 @@ def dominated_queries(constraint: DatasetConstraint, query: CandidateQuery, floo
 
 
 class _Pending(NamedTuple):
-    draw: BatchDraw
+    draw: Future | BatchDraw
     distances: Future | _Distances
 
 
@@ -234,6 +234,13 @@ class BatchDistances:
 
     #: whether the candidate bounds and searches run in a worker thread, beside the training loop
     prefetches = False
+    #: whether the next batch is drawn (sampled, its actions and target values computed) in that worker too
+    draws_in_worker = False
+
+    def wait_for_draw(self) -> None:
+        """Return once the next batch's draw is done, before the step changes any network the draw reads (its
+        optimiser steps and Polyak update): a draw in the worker then reads the networks a draw in the training
+        loop would, and the training is the same to the bit. Without a worker draw, at once."""
 
     def close(self) -> None:
         """Drop any queued work (training stops)."""
@@ -406,12 +413,13 @@ class BatchDistances:
         """Wait for a batch's search (timed) and assemble its :class:`TrainingBatch`."""
         wait_start = time.perf_counter()
         found = pending.distances.result() if isinstance(pending.distances, Future) else pending.distances
+        draw = pending.draw.result() if isinstance(pending.draw, Future) else pending.draw
         self.timing["wait"] += time.perf_counter() - wait_start
         d_policy, nearest, d_next, d_extra, extra_skipped = found
-        samples, actions = pending.draw.samples, pending.draw.actions
+        samples, actions = draw.samples, draw.actions
         extra_distances = None
         if d_extra is not None:
-            extra_distances = d_extra.reshape(len(pending.draw.extra_actions), len(samples.rewards), 1)  # type: ignore[arg-type]
+            extra_distances = d_extra.reshape(len(draw.extra_actions), len(samples.rewards), 1)  # type: ignore[arg-type]
         return TrainingBatch(
             observations=samples.observations,
             actions=samples.actions,
@@ -425,12 +433,12 @@ class BatchDistances:
             next_actions=actions.next,
             dff_next_actions=actions.dff_next,
             next_distances=d_next[:, None],
-            target_values=pending.draw.target_values,
+            target_values=draw.target_values,
             extra_distances=extra_distances,
-            extra_actions=pending.draw.extra_actions,
-            extra_observations=pending.draw.extra_observations,
+            extra_actions=draw.extra_actions,
+            extra_observations=draw.extra_observations,
             extra_skipped=extra_skipped,
-            policy_searched=pending.draw.search_policy,
+            policy_searched=draw.search_policy,
         )
 
 
@@ -439,28 +447,46 @@ class PrefetchingBatchDistances(BatchDistances):
     search queued in a worker thread, before the current step's networks update (torch's kernels and the
     KD-tree release the GIL).
 
-    Takes the arguments of :class:`BatchDistances`.
+    Takes the arguments of :class:`BatchDistances`, and:
+
+    :param draw_in_worker: draw the next batch in the worker as well, while the step's networks run forward
+        and backward; the step calls :meth:`wait_for_draw` before it changes a network. Only for a training
+        step that draws no random numbers of torch's global generator itself (the draw's come in the same
+        order from either thread: the same training to the bit)
     """
 
     prefetches = True
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, draw_in_worker: bool = False, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        self.draws_in_worker = draw_in_worker
         self._executor: ThreadPoolExecutor | None = None
         self._pending: _Pending | None = None
 
     def next_batch(self, batch_size: int) -> TrainingBatch:
         self._step_start = time.perf_counter()
-        if self._pending is None or len(self._pending.draw.samples.indices) != batch_size:
+        if self._pending is not None and self._pending_size() != batch_size:
+            self.close()  # another batch size: drop the queued batch
+        if self._pending is None:
             self._pending = self._submit(self.draw(batch_size, self.skip_dominated_next_queries))
         current = self._pending
-        # Queue the next batch's queries: they run while this step's networks update.
-        self.steps_ahead = 1
-        try:
-            self._pending = self._submit(self.draw(batch_size, self.skip_dominated_next_queries))
-        finally:
-            self.steps_ahead = 0
+        # Queue the next batch's queries (and its draw): they run while this step's networks update.
+        if self.draws_in_worker:
+            drawn = self._in_worker(self._draw_ahead, batch_size)
+            self._pending = _Pending(drawn, self._in_worker(self._search_drawn, drawn))
+        else:
+            self.steps_ahead = 1
+            try:
+                self._pending = self._submit(self.draw(batch_size, self.skip_dominated_next_queries))
+            finally:
+                self.steps_ahead = 0
         return self._result(current)
+
+    def wait_for_draw(self) -> None:
+        if self._pending is not None and isinstance(self._pending.draw, Future):
+            start = time.perf_counter()
+            self._pending.draw.result()
+            self.timing["wait"] += time.perf_counter() - start
 
     def close(self) -> None:
         if self._pending is not None and isinstance(self._pending.distances, Future):
@@ -471,9 +497,30 @@ class PrefetchingBatchDistances(BatchDistances):
             self._executor = None
 
     def _run(self, search: Callable[..., _Distances], *args: Any) -> Future | _Distances:
+        return self._in_worker(search, *args)
+
+    def _in_worker(self, job: Callable[..., Any], *args: Any) -> Future:
+        """``job(*args)`` queued in the worker thread (one, so jobs run in the order queued)."""
         if self._executor is None:
             # OpenMP's thread count is per calling thread: set pykdtree's to 1 in the worker as well.
             self._executor = ThreadPoolExecutor(
                 max_workers=1, thread_name_prefix="dcrl-nn", initializer=set_kdtree_threads, initargs=(1,)
             )
-        return self._executor.submit(search, *args)
+        return self._executor.submit(job, *args)
+
+    def _pending_size(self) -> int:
+        assert self._pending is not None
+        draw = self._pending.draw
+        return len((draw.result() if isinstance(draw, Future) else draw).samples.indices)
+
+    def _draw_ahead(self, batch_size: int) -> BatchDraw:
+        """The next step's draw, in the worker (the training loop draws nothing meanwhile)."""
+        self.steps_ahead = 1
+        try:
+            return self.draw(batch_size, self.skip_dominated_next_queries)
+        finally:
+            self.steps_ahead = 0
+
+    def _search_drawn(self, drawn: Future) -> _Distances:
+        """:meth:`_bound_and_search` of the draw queued just before, in the worker (it has finished there)."""
+        return self._bound_and_search(drawn.result())

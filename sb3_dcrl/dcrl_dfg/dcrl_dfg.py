@@ -107,6 +107,11 @@ class DCRL_DFG(DFFActorCritic):
         whose DFF lower bound sits at ``pi(s)``; on the others only the statistics ``train/ood_rate`` and
         ``train/mean_distance`` would, which are then recorded on the searched steps only. The networks train the
         same either way (docs/benchmarks.md)
+    :param prefetch_draw: with ``prefetch``, draw the next batch in the worker thread as well (the sample,
+        ``pi(s)``, the target actions, the lower-bound pairs, and the target members at ``s'`` when no Polyak
+        update comes between), while this step's critic runs forward and backward; the step waits for that draw
+        before its first optimiser step. The networks train the same to the bit either way; off suits a model
+        whose search alone keeps the worker busy (docs/benchmarks.md)
     :param _init_setup_model: build the networks on creation
     """
 
@@ -125,6 +130,7 @@ class DCRL_DFG(DFFActorCritic):
     dff_lower_bound_freq = 1
     nn_action_reduction = "sum"
     search_policy_every_step = False  # the same training either way
+    prefetch_draw = True  # the same training either way
     #: arguments a DCRL_DFG without DFF networks (``policy_kwargs`` ``n_feasibility=0``, lambda 0) never reads: it
     #: trains the same whatever their values (a stored run of the scores grid's PRDC ablation outlives their changes)
     dff_only_arguments: ClassVar[tuple[str, ...]] = (
@@ -167,6 +173,7 @@ class DCRL_DFG(DFFActorCritic):
         dff_hinge_margin: float = 0.0,
         nn_action_reduction: str = "sum",
         search_policy_every_step: bool = False,
+        prefetch_draw: bool = True,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -211,6 +218,7 @@ class DCRL_DFG(DFFActorCritic):
         self.dff_hinge = dff_hinge
         self.dff_hinge_margin = dff_hinge_margin
         self.search_policy_every_step = search_policy_every_step
+        self.prefetch_draw = prefetch_draw
         self._lower_bound_draws = 0
         super().__init__(policy, env, dataset=dataset, _init_setup_model=_init_setup_model, **kwargs)
 
@@ -230,6 +238,10 @@ class DCRL_DFG(DFFActorCritic):
         searched with the batch's), and whether its step reads ``d(s, pi(s))`` (:meth:`_reads_policy_distances`)."""
         draw = self._with_lower_bound(super()._draw(batch_size, with_target_values))
         return draw._replace(search_policy=self._reads_policy_distances(draw))
+
+    def _draws_in_worker(self) -> bool:
+        # The step itself draws no random numbers: the worker's draws take torch's in the same order.
+        return self.prefetch_draw
 
     def _reads_policy_distances(self, draw: BatchDraw) -> bool:
         """Whether the step that ``draw`` serves reads the exact ``d(s, pi(s))`` or its nearest key: an actor step
@@ -318,6 +330,7 @@ class DCRL_DFG(DFFActorCritic):
             self._record("train/dff_regression_loss", f_regression.item())
         self.critic.optimizer.zero_grad()
         loss.backward()
+        self.batch_distances.wait_for_draw()  # a next draw in the worker reads the networks before their update
         self.critic.optimizer.step()
 
         self._record("train/critic_loss", critic_loss.item())
