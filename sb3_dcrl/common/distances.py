@@ -4,7 +4,8 @@ A training step needs, at its batch, the exact distance ``d(s, pi(s))`` with its
 and ``d(s', a')`` at the DFF's next action. :class:`BatchDistances` computes them when the step asks;
 :class:`PrefetchingBatchDistances` queues the next batch's candidate bounds and searches in a worker thread
 while the networks update (its actions are then those of the networks one update earlier; the distances
-are exact for them), and can draw that batch there too (``draw_in_worker``: the same training to the bit). Both bound every query by its candidates on the training device first
+are exact for them), and can draw that batch there too (``draw_in_worker``: the same training to the bit).
+Both bound every query by its candidates on the training device first
 (:meth:`~sb3_dcrl.common.constraint.DatasetConstraint.candidate_bounds`), can leave out the next-state
 searches whose cost cannot change the DFF target, and count the time spent (:attr:`BatchDistances.timing`).
 """
