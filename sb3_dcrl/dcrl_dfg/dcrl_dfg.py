@@ -110,8 +110,9 @@ class DCRL_DFG(DFFActorCritic):
     :param prefetch_draw: with ``prefetch``, draw the next batch in the worker thread as well (the sample,
         ``pi(s)``, the target actions, the lower-bound pairs, and the target members at ``s'`` when no Polyak
         update comes between), while this step's critic runs forward and backward; the step waits for that draw
-        before its first optimiser step. The networks train the same to the bit either way; off suits a model
-        whose search alone keeps the worker busy (docs/benchmarks.md)
+        before its first optimiser step. The networks train the same to the bit either way. Off by default: on
+        the 2-core machine the gain was within its noise, and a model whose search alone keeps the worker busy
+        loses (measured: docs/benchmarks.md)
     :param _init_setup_model: build the networks on creation
     """
 
@@ -130,7 +131,7 @@ class DCRL_DFG(DFFActorCritic):
     dff_lower_bound_freq = 1
     nn_action_reduction = "sum"
     search_policy_every_step = False  # the same training either way
-    prefetch_draw = True  # the same training either way
+    prefetch_draw = False  # the same training either way
     #: arguments a DCRL_DFG without DFF networks (``policy_kwargs`` ``n_feasibility=0``, lambda 0) never reads: it
     #: trains the same whatever their values (a stored run of the scores grid's PRDC ablation outlives their changes)
     dff_only_arguments: ClassVar[tuple[str, ...]] = (
@@ -173,7 +174,7 @@ class DCRL_DFG(DFFActorCritic):
         dff_hinge_margin: float = 0.0,
         nn_action_reduction: str = "sum",
         search_policy_every_step: bool = False,
-        prefetch_draw: bool = True,
+        prefetch_draw: bool = False,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
