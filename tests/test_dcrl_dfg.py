@@ -141,12 +141,12 @@ def test_drawing_in_the_worker_trains_the_same(pendulum_data, pendulum_env, kwar
     assert th.equal(runs[True][0], runs[False][0])
     delay = kwargs.get("policy_delay", 2)
     in_worker_targets, inline_targets = runs[True][1], runs[False][1]
-    if kwargs.get("skip_dominated_next_queries"):
-        assert all(inline_targets) and all(in_worker_targets)
-    else:
-        # Draw i + 1 serves step i + 1 and is made during step i (1-based): ahead only after a step with no update.
-        assert not any(inline_targets)
-        assert in_worker_targets == [False] + [step % delay != 0 for step in range(1, len(in_worker_targets))]
+    # Draw i + 1 serves step i + 1 and is made during step i (1-based): its target values are that step's own only
+    # after a step with no Polyak update; the first draw serves the step it is made in.
+    after_no_update = [step % delay != 0 for step in range(1, len(in_worker_targets))]
+    shortcut = bool(kwargs.get("skip_dominated_next_queries"))  # its draws take them in the loop too, where they hold
+    assert in_worker_targets == [shortcut, *after_no_update]
+    assert inline_targets == ([True, *after_no_update] if shortcut else [False] * len(inline_targets))
 
 
 def test_dual_ascent_and_prdc_ablation(pendulum_data, pendulum_env) -> None:
@@ -372,16 +372,28 @@ def test_dominated_next_queries_change_no_target(pendulum_data, pendulum_env, co
     th.testing.assert_close(batches[True].policy_distances, batches[False].policy_distances, rtol=0.0, atol=0.0)
 
 
-def test_skipping_dominated_queries_trains_identically_inline(pendulum_data, pendulum_env) -> None:
-    """Without prefetch the shortcut changes no number of the training (same seed, same parameters)."""
-    params = []
+@pytest.mark.parametrize("prefetch_draw", [None, False, True])
+def test_skipping_dominated_queries_trains_identically(pendulum_data, pendulum_env, prefetch_draw) -> None:
+    """The shortcut changes no number of the training (same seed, same parameters), inline (None) and prefetched:
+    a batch drawn before a Polyak update that precedes its step searches all its next-state queries."""
+    params, skipped = [], []
+    prefetch = {"prefetch": False} if prefetch_draw is None else {"prefetch_draw": prefetch_draw}
     for skip in (True, False):
         model = DCRL_DFG(
-            "MlpPolicy", pendulum_env, dataset=pendulum_data, prefetch=False, skip_dominated_next_queries=skip, seed=0, **SMALL
+            "MlpPolicy",
+            pendulum_env,
+            dataset=pendulum_data,
+            skip_dominated_next_queries=skip,
+            seed=0,
+            candidate_neighbours=0,  # no query certified: every dominated one is a search left out
+            **prefetch,
+            **SMALL,
         )
-        model.learn(200)
+        model.learn(300)
         params.append(th.cat([p.detach().flatten() for p in model.policy.parameters()]))
+        skipped.append(model.nn_timing["next_skipped"])
     assert th.equal(params[0], params[1])
+    assert skipped[0] > 0 and skipped[1] == 0
 
 
 def test_the_torch_search_runs_on_the_model_device(pendulum_data, pendulum_env) -> None:

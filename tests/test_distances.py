@@ -80,11 +80,16 @@ def test_extra_actions_get_exact_distances_at_the_batch_states(model: DCRL_DFG) 
         np.testing.assert_allclose(batch.extra_distances[k, :, 0].numpy(), exact, rtol=1e-5, atol=1e-6)
 
 
-def test_the_shortcut_needs_the_target_values(model: DCRL_DFG) -> None:
+def test_the_shortcut_searches_a_draw_without_target_values(model: DCRL_DFG) -> None:
+    """A draw without the step's target values (made before a Polyak update) has all its next-state queries
+    searched: the same distances as without the shortcut."""
     draw = model._draw(16, False)
-    distances = BatchDistances(model.constraint, lambda n, targets: draw, model.device, skip_dominated_next_queries=True)
-    with pytest.raises(ValueError, match="needs the target values"):
-        distances.next_batch(16)
+    batches = []
+    for skip in (True, False):
+        distances = BatchDistances(model.constraint, lambda n, targets: draw, model.device, skip_dominated_next_queries=skip)
+        batches.append(distances.next_batch(16))
+        assert distances.timing["next_skipped"] == 0
+    th.testing.assert_close(batches[0].next_distances, batches[1].next_distances, rtol=0.0, atol=0.0)
 
 
 def test_step_timing_is_recorded_every_100_steps(model: DCRL_DFG) -> None:

@@ -259,18 +259,25 @@ class DFFActorCritic(OfflineAlgorithm):
         samples = self.replay_buffer.sample(batch_size)
         actions = self._step_actions(samples.observations, samples.next_observations)
         target_values = None
-        if with_target_values or self._target_values_ahead():
+        # Only the step's own target values: a draw made before a Polyak update that precedes its step has none
+        # (its step computes them; the dominated shortcut searches all of that batch's next-state queries).
+        if (with_target_values or self._target_values_ahead()) and self._sees_step_targets():
             target_values = self._target_values(samples.next_observations, actions.next, actions.dff_next)
         return BatchDraw(samples, actions, target_values)
 
-    def _target_values_ahead(self) -> bool:
-        """Whether a draw in the worker for the next step computes that step's target members at ``s'`` there:
-        when the current step makes no Polyak update (``_n_updates`` not a multiple of ``policy_delay``), the
-        target networks stay as they are until the next step reads them, so the values are the same."""
+    def _sees_step_targets(self) -> bool:
+        """Whether the target networks, as a draw finds them now, are those of the step it serves: a draw for the
+        current step, or one a step ahead during a step that makes no Polyak update (``_n_updates`` not a multiple
+        of ``policy_delay``: the target networks stay as they are until the next step reads them)."""
         distances = self.batch_distances
-        if distances is None or not distances.draws_in_worker or distances.steps_ahead != 1:
-            return False
-        return self._n_updates % self.policy_delay != 0
+        ahead = distances.steps_ahead if distances is not None else 0
+        return ahead == 0 or self._n_updates % self.policy_delay != 0
+
+    def _target_values_ahead(self) -> bool:
+        """Whether a draw in the worker for the next step computes that step's target members at ``s'`` there
+        (when they are that step's own, :meth:`_sees_step_targets`)."""
+        distances = self.batch_distances
+        return distances is not None and distances.draws_in_worker and distances.steps_ahead == 1
 
     def _step_actions(self, obs: th.Tensor, next_obs: th.Tensor) -> StepActions:
         """Without gradients: ``pi(s)``, the TD3 target action ``clip(pi_target(s') + clip(noise, -c, c), -1, 1)``

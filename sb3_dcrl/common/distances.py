@@ -161,7 +161,8 @@ class BatchDistances:
 
     :param constraint: the dataset constraint (candidate bounds, exact search, costs)
     :param draw: ``draw(batch_size, with_target_values)``: a sampled batch with its actions, and the target
-        members at ``s'`` when ``with_target_values`` (the dominated shortcut decides with them)
+        members at ``s'`` when ``with_target_values`` and they are those of the step the batch serves (the
+        dominated shortcut decides with them; a batch drawn without them has all its next-state queries searched)
     :param device: device of the distance tensors
     :param skip_dominated_next_queries: leave out the search of a next-state query whose cost cannot change
         the DFF target (its candidate bound stands in for the distance: the targets are the same)
@@ -308,9 +309,7 @@ class BatchDistances:
         n_queries = int(inside.sum()) + int(outside.sum())
         next_bounds = next_query.bound  # the filtering below makes new arrays
         searched = np.ones(len(next_bounds), dtype=bool)
-        if self.skip_dominated_next_queries and self.next_distances:
-            if draw.target_values is None:
-                raise ValueError("skip_dominated_next_queries needs the target values at s' in the draw.")
+        if self.skip_dominated_next_queries and self.next_distances and draw.target_values is not None:
             searched, outside = self._undominated(draw.target_values.dff, inside, outside, next_query)
             next_query = CandidateQuery(*(part[searched] for part in next_query))
         extra_query: CandidateQuery | None = None

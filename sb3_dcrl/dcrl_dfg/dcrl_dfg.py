@@ -66,8 +66,10 @@ class DCRL_DFG(DFFActorCritic):
         norm ``||pi(s) - a_nn||^2`` (docs/design.md), or ``"mean"``, the squared norm over the action dimension,
         as PRDC's own code and d3rlpy's take it (``mse_loss``): the same pull divided by the action dimension
     :param skip_dominated_next_queries: leave out the exact search of a next-state query whose cost cannot
-        change the DFF target (the targets are the same; with ``prefetch`` the decision uses the target
-        networks one update earlier). Off by default (measured: docs/benchmarks.md)
+        change the DFF target (the targets are the same: the networks train the same to the bit). With
+        ``prefetch`` a batch drawn before a Polyak update that precedes its step (one in ``policy_delay``) has
+        all its next-state queries searched, since the decision needs that step's target networks. Off by default
+        (measured: docs/benchmarks.md)
     :param dff_lower_bound_noise: largest noise scale ``sigma`` of the actions where the lower bound
         ``F(s, a) >= h(s, a)`` is enforced: batch state ``i`` takes ``pi(s) + sigma_i * xi`` (clipped to the box),
         ``sigma_i`` cycling over ``sigma * (0, 1/8, 1/4, 1/2, 1)``, with its exact cost. 0 (and no state
