@@ -141,3 +141,23 @@ def test_a_draw_that_leaves_out_the_policy_queries_keeps_their_bounds(pendulum_d
     np.testing.assert_allclose(searched.policy_distances[:, 0].numpy(), exact, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(constraint.dataset_keys[searched.nearest.numpy()], constraint.dataset_keys[nearest], atol=1e-5)
     assert distances.search_policy_now(searched) is searched
+
+
+def test_a_failed_search_raises_once(pendulum_data, pendulum_env) -> None:
+    """A search that fails in the worker raises in the training step, once: dropping the queued batch at the end of
+    training does not raise it a second time over the first."""
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, policy_kwargs={"net_arch": [16]})
+    distances = model.batch_distances
+    assert distances is not None and distances.prefetches
+    search, calls = distances._bound_and_search, []
+
+    def failing(draw):
+        calls.append(1)
+        if len(calls) >= 3:
+            raise RuntimeError("search failed")
+        return search(draw)
+
+    distances._bound_and_search = failing  # type: ignore[method-assign]
+    with pytest.raises(RuntimeError, match="search failed") as failure:
+        model.learn(10)
+    assert failure.value.__context__ is None and len(calls) >= 4  # the queued batch's search ran and failed too

@@ -489,8 +489,8 @@ class PrefetchingBatchDistances(BatchDistances):
             self.timing["wait"] += time.perf_counter() - start
 
     def close(self) -> None:
-        if self._pending is not None and isinstance(self._pending.distances, Future):
-            self._pending.distances.result()
+        # The queued batch is dropped: wait for the worker, but raise nothing of its (a failed search of the
+        # current batch has raised in the step already; here it would only hide that error under a second one).
         self._pending = None
         if self._executor is not None:
             self._executor.shutdown(wait=True)
