@@ -475,11 +475,7 @@ class PrefetchingBatchDistances(BatchDistances):
             drawn = self._in_worker(self._draw_ahead, batch_size)
             self._pending = _Pending(drawn, self._in_worker(self._search_drawn, drawn))
         else:
-            self.steps_ahead = 1
-            try:
-                self._pending = self._submit(self.draw(batch_size, self.skip_dominated_next_queries))
-            finally:
-                self.steps_ahead = 0
+            self._pending = self._submit(self._draw_ahead(batch_size))
         return self._result(current)
 
     def wait_for_draw(self) -> None:
@@ -514,7 +510,7 @@ class PrefetchingBatchDistances(BatchDistances):
         return len((draw.result() if isinstance(draw, Future) else draw).samples.indices)
 
     def _draw_ahead(self, batch_size: int) -> BatchDraw:
-        """The next step's draw, in the worker (the training loop draws nothing meanwhile)."""
+        """The next step's draw (in the worker with ``draw_in_worker``: the training loop draws nothing meanwhile)."""
         self.steps_ahead = 1
         try:
             return self.draw(batch_size, self.skip_dominated_next_queries)
