@@ -604,3 +604,34 @@ def test_the_curves_give_each_algorithm_its_own_colour_and_one_legend_entry(monk
     assert sorted(labels) == sorted(bs.algorithm_label(a, config) for a in ("dcrl_dfg", "dcrl_dfi", "dfg_plain"))
     colors = {tuple(handle.get_color()) for handle in legend.legend_handles}
     assert len(colors) == 3
+
+
+def test_policy_defaults_are_recorded_and_a_changed_one_makes_a_run_stale():
+    """A run stored before policy defaults were recorded stays current; a changed DFF size makes it stale, and a
+    variant that named the new size becomes the default's twin."""
+    from sb3_dcrl.benchmark.scores.store import settings_compatible
+
+    defaults = bs.constructor_defaults("DCRL_DFG")
+    assert defaults["policy_kwargs.n_feasibility"] == 2 and defaults["policy_kwargs.dff_net_arch"] is None
+    assert defaults["policy_kwargs.activation_fn"] == "torch.nn.modules.activation.ReLU"
+    assert bs.constructor_defaults("BehaviorCloning")["net_arch"] == [256, 256]  # a tuple default, as JSON stores it
+    base = {"dataset": "d", "algo": "dcrl_dfg", "seed": 0, "steps": 10}
+    current = {**base, "hyperparameters": {}, "defaults": defaults}
+    unrecorded = {k: v for k, v in defaults.items() if not k.startswith("policy_kwargs.")}
+    older = {**base, "hyperparameters": {}, "defaults": unrecorded}
+    assert settings_compatible(older, current, "DCRL_DFG")
+    smaller = {**current, "defaults": {**defaults, "policy_kwargs.dff_net_arch": [128, 128]}}
+    assert not settings_compatible(older, smaller, "DCRL_DFG")
+    assert not settings_compatible(current, smaller, "DCRL_DFG")
+    variant = {**older, "algo": "dfg_dff128", "hyperparameters": {"policy_kwargs": {"dff_net_arch": [128, 128]}}}
+    assert settings_compatible(variant, smaller, "DCRL_DFG", same_algorithm=False)
+    assert not settings_compatible(variant, current, "DCRL_DFG", same_algorithm=False)
+    # The DFF-free ablation never reads the DFFs' size: the change leaves its runs as they are.
+    ablation = {"policy_kwargs": {"n_feasibility": 0}, "nn_action_weight": 1.0}
+    stored = {**older, "hyperparameters": ablation}
+    assert settings_compatible(stored, {**current, "hyperparameters": ablation}, "DCRL_DFG")
+    assert settings_compatible(stored, {**smaller, "hyperparameters": ablation}, "DCRL_DFG")
+    # The report names a changed policy default, and says nothing of one recorded only since.
+    changed = {"dataset": "d", "algo": "dcrl_dfg", "seed": 1, "defaults": {**defaults, "policy_kwargs.n_critics": 3}}
+    (line,) = bs.stale_defaults([changed, {**older, "seed": 2}])
+    assert "policy_kwargs.n_critics = 3 (now 2)" in line and "not recorded" not in line

@@ -39,20 +39,78 @@ def in_package_classes() -> dict[str, type]:
     return {"DCRL_DFG": DCRL_DFG, "DCRL_DFI": DCRL_DFI, "BehaviorCloning": BehaviorCloning}
 
 
+#: How a policy default is named among a run's recorded defaults: ``policy_kwargs.dff_net_arch``, the key that a
+#: ``policy_kwargs`` keyword argument of the same name replaces (:func:`effective_arguments`).
+POLICY_PREFIX = "policy_kwargs."
+
+#: The defaults that runs stored before they were recorded trained with, by class: a run without the key is the
+#: run these values give (:func:`is_legacy_default`). Policy defaults and sequence-valued defaults were first
+#: recorded in the twenty-third period; a later default, of any kind, is compared with the class attribute of
+#: its name instead.
+UNRECORDED_DEFAULTS: dict[str, dict[str, Any]] = {
+    **{
+        name: {
+            f"{POLICY_PREFIX}net_arch": None,
+            f"{POLICY_PREFIX}activation_fn": "torch.nn.modules.activation.ReLU",
+            f"{POLICY_PREFIX}features_extractor_class": "sb3_dcrl.common.policies.NormalizedFlattenExtractor",
+            f"{POLICY_PREFIX}features_extractor_kwargs": None,
+            f"{POLICY_PREFIX}normalize_images": True,
+            f"{POLICY_PREFIX}optimizer_class": "torch.optim.adam.Adam",
+            f"{POLICY_PREFIX}optimizer_kwargs": None,
+            f"{POLICY_PREFIX}n_critics": 2,
+            f"{POLICY_PREFIX}share_features_extractor": False,
+            f"{POLICY_PREFIX}n_feasibility": 2,
+            f"{POLICY_PREFIX}dff_net_arch": None,
+        }
+        for name in ("DCRL_DFG", "DCRL_DFI")
+    },
+    "BehaviorCloning": {"net_arch": [256, 256]},
+}
+
+#: Arguments of a policy's constructor that the algorithm passes, not defaults of a run.
+_POLICY_ARGUMENTS = {"observation_space", "action_space", "lr_schedule"}
+
+
+def _recorded_value(value: Any) -> tuple[bool, Any]:
+    """``(True, value as stored in JSON)`` for a default worth recording, else ``(False, None)``: scalars, ``None``,
+    sequences of scalars (as lists) and classes (by their qualified name)."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return True, value
+    if isinstance(value, (list, tuple)) and all(isinstance(v, (bool, int, float, str)) for v in value):
+        return True, list(value)
+    if isinstance(value, type):
+        return True, f"{value.__module__}.{value.__qualname__}"
+    return False, None
+
+
 def constructor_defaults(class_name: str) -> dict[str, Any]:
-    """The scalar default arguments of an in-package algorithm: a changed default makes stored runs stale."""
+    """The default arguments of an in-package algorithm and of its ``MlpPolicy`` (named ``policy_kwargs.<name>``):
+    a changed default makes stored runs stale.
+
+    Recorded are the algorithm's scalar and sequence defaults (``None`` ones are left out: they stand for a value
+    chosen from the data, such as ``epsilon``) and every policy default that JSON can hold, classes by name.
+    """
     cls = in_package_classes()[class_name]
     defaults: dict[str, Any] = {}
     # A class passes its bases' arguments through **kwargs: their defaults are its defaults too.
     for klass in reversed([k for k in cls.__mro__ if k.__module__.startswith("sb3_dcrl.")]):
-        defaults.update(
-            (name, p.default)
-            for name, p in inspect.signature(klass).parameters.items()
-            if isinstance(p.default, (bool, int, float, str)) and not name.startswith("_")
-        )
+        for name, p in inspect.signature(klass).parameters.items():
+            if p.default is None or isinstance(p.default, type) or name.startswith("_"):
+                continue
+            keep, value = _recorded_value(p.default)
+            if keep:
+                defaults[name] = value
     if class_name == "DCRL_DFI":
         # DCRL_DFG options that DCRL_DFI held fixed while it subclassed DCRL_DFG: stored runs name them.
         defaults.update(nn_action_weight=0.0, skip_dominated_next_queries=False)
+    policy = getattr(cls, "policy_aliases", {}).get("MlpPolicy")
+    if policy is not None:
+        for name, p in inspect.signature(policy).parameters.items():
+            if name in _POLICY_ARGUMENTS or p.default is inspect.Parameter.empty:
+                continue
+            keep, value = _recorded_value(p.default)
+            if keep:
+                defaults[POLICY_PREFIX + name] = value
     return defaults
 
 
@@ -78,15 +136,26 @@ def run_settings(config: ScoresConfig, dataset: Any, algo: str, seed: int) -> di
     }
 
 
+def flat_arguments(hyperparameters: dict[str, Any]) -> dict[str, Any]:
+    """Keyword arguments with ``policy_kwargs`` spread into ``policy_kwargs.<name>`` keys, as the policy defaults
+    are recorded (:func:`constructor_defaults`): each replaces the default of its name."""
+    flat = {k: v for k, v in hyperparameters.items() if k != "policy_kwargs"}
+    for name, value in (hyperparameters.get("policy_kwargs") or {}).items():
+        flat[POLICY_PREFIX + name] = list(value) if isinstance(value, tuple) else value
+    return flat
+
+
 def unread_defaults(class_name: str | None, hyperparameters: dict[str, Any]) -> set[str]:
     """Class defaults that a run with these keyword arguments never reads, so that their changes leave it as it
-    is: those its keyword arguments set (the PRDC ablation's ``nn_action_weight``), and, for a DCRL_DFG without
-    DFF networks (``policy_kwargs`` ``n_feasibility=0``), :attr:`~sb3_dcrl.DCRL_DFG.dff_only_arguments`."""
+    is: those its keyword arguments set (the PRDC ablation's ``nn_action_weight`` and ``policy_kwargs``
+    ``n_feasibility``), and, for a DCRL_DFG without DFF networks (``policy_kwargs`` ``n_feasibility=0``),
+    :attr:`~sb3_dcrl.DCRL_DFG.dff_only_arguments` and the DFF networks' ``dff_net_arch``."""
     if class_name is None:
         return set()
-    unread = set(hyperparameters)
+    unread = set(flat_arguments(hyperparameters))
     if class_name == "DCRL_DFG" and (hyperparameters.get("policy_kwargs") or {}).get("n_feasibility") == 0:
         unread |= set(in_package_classes()["DCRL_DFG"].dff_only_arguments)  # type: ignore[attr-defined]
+        unread.add(POLICY_PREFIX + "dff_net_arch")
     return unread
 
 
@@ -102,7 +171,7 @@ def effective_arguments(settings: dict[str, Any], class_name: str) -> dict[str, 
     """The arguments an in-package run trains with: its class defaults (those it reads, :func:`unread_defaults`)
     overlaid by its keyword arguments."""
     read = _read_settings(settings, class_name)
-    return {**read.get("defaults", {}), **read.get("hyperparameters", {})}
+    return {**read.get("defaults", {}), **flat_arguments(read.get("hyperparameters", {}))}
 
 
 def settings_compatible(
@@ -184,10 +253,14 @@ def stage_twin(folder: Path, twin: Path) -> Path:
 
 
 def is_legacy_default(class_name: str, name: str, value: Any) -> bool:
-    """Whether ``value`` of the argument ``name`` is what the class keeps for models saved before the argument
-    existed (its class attribute of that name): a run started then trained as this value trains."""
+    """Whether ``value`` of the default ``name`` is what a run stored before the default was recorded trained with:
+    its value in :data:`UNRECORDED_DEFAULTS`, or else the class attribute of that name (what the class keeps for
+    models saved before the argument existed)."""
+    unrecorded = UNRECORDED_DEFAULTS.get(class_name, {})
+    if name in unrecorded:
+        return bool(unrecorded[name] == value)
     missing = object()
-    return getattr(in_package_classes()[class_name], name, missing) == value
+    return bool(getattr(in_package_classes()[class_name], name, missing) == value)
 
 
 def is_finished(folder: Path, settings: dict[str, Any], class_name: str | None = None) -> bool:
