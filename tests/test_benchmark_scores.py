@@ -606,7 +606,7 @@ def test_the_curves_give_each_algorithm_its_own_colour_and_one_legend_entry(monk
     assert len(colors) == 3
 
 
-def test_policy_defaults_are_recorded_and_a_changed_one_makes_a_run_stale():
+def test_policy_defaults_are_recorded_and_a_changed_one_makes_a_run_stale(monkeypatch):
     """A run stored before policy defaults were recorded stays current; a changed DFF size makes it stale, and a
     variant that named the new size becomes the default's twin."""
     from sb3_dcrl.benchmark.scores.store import settings_compatible
@@ -615,6 +615,7 @@ def test_policy_defaults_are_recorded_and_a_changed_one_makes_a_run_stale():
     assert defaults["policy_kwargs.n_feasibility"] == 2 and defaults["policy_kwargs.dff_net_arch"] is None
     assert defaults["policy_kwargs.activation_fn"] == "torch.nn.modules.activation.ReLU"
     assert bs.constructor_defaults("BehaviorCloning")["net_arch"] == [256, 256]  # a tuple default, as JSON stores it
+    assert bs.constructor_defaults("DCRL_DFI")["policy_kwargs.n_feasibility"] == 4  # the algorithm's, not the signature's
     base = {"dataset": "d", "algo": "dcrl_dfg", "seed": 0, "steps": 10}
     current = {**base, "hyperparameters": {}, "defaults": defaults}
     unrecorded = {k: v for k, v in defaults.items() if not k.startswith("policy_kwargs.")}
@@ -631,6 +632,12 @@ def test_policy_defaults_are_recorded_and_a_changed_one_makes_a_run_stale():
     stored = {**older, "hyperparameters": ablation}
     assert settings_compatible(stored, {**current, "hyperparameters": ablation}, "DCRL_DFG")
     assert settings_compatible(stored, {**smaller, "hyperparameters": ablation}, "DCRL_DFG")
+    # An algorithm's own policy default (DCRL_DFG.default_policy_kwargs) is what it records.
+    from sb3_dcrl import DCRL_DFG
+
+    monkeypatch.setattr(DCRL_DFG, "default_policy_kwargs", {"dff_net_arch": (128, 128)})
+    assert bs.constructor_defaults("DCRL_DFG") == smaller["defaults"]
+    monkeypatch.undo()
     # The report names a changed policy default, and says nothing of one recorded only since.
     changed = {"dataset": "d", "algo": "dcrl_dfg", "seed": 1, "defaults": {**defaults, "policy_kwargs.n_critics": 3}}
     (line,) = bs.stale_defaults([changed, {**older, "seed": 2}])

@@ -10,7 +10,7 @@ import pytest
 import torch as th
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 
-from sb3_dcrl import DCRL_DFG
+from sb3_dcrl import DCRL_DFG, DCRL_DFI
 from sb3_dcrl.datasets import DatasetError, OfflineDataset, save_hdf5
 
 SMALL = {"policy_kwargs": {"net_arch": [32, 32]}, "batch_size": 64}
@@ -282,6 +282,29 @@ def test_the_critic_ensemble_names_its_members(pendulum_data, pendulum_env) -> N
     )
     with pytest.raises(ValueError, match="level must be 1"):
         model.feasibility(pendulum_data.observations[:2], pendulum_data.actions[:2], level=2)
+
+
+def test_the_algorithms_policy_defaults_build_the_model_and_a_saved_model_keeps_its_own(
+    tmp_path, pendulum_data, pendulum_env, monkeypatch
+) -> None:
+    """default_policy_kwargs fill what the caller's policy_kwargs leave out; a model saved with them loads with them
+    after the default has changed."""
+    monkeypatch.setattr(DCRL_DFG, "default_policy_kwargs", {"dff_net_arch": [16]})
+    model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, policy_kwargs={"net_arch": [32, 32]})
+    assert model.policy_kwargs == {"net_arch": [32, 32], "n_feasibility": 2, "dff_net_arch": [16]}
+    assert model.critic.dff_ensemble is not None
+    assert [tuple(layer.weight.shape) for layer in model.critic.dff_ensemble.layers] == [(2, 4, 16), (2, 16, 1)]
+    model.policy_kwargs["dff_net_arch"].append(4)  # a model's copy, not the class's
+    assert DCRL_DFG.default_policy_kwargs == {"dff_net_arch": [16]}
+    model.policy_kwargs["dff_net_arch"].pop()
+    own = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs={"net_arch": [32], "dff_net_arch": [8]})
+    assert own.critic.dff_ensemble is not None and own.critic.dff_ensemble.layers[0].weight.shape[-1] == 8
+    model.save(tmp_path / "made_with_16")
+    monkeypatch.setattr(DCRL_DFG, "default_policy_kwargs", {})
+    loaded = DCRL_DFG.load(tmp_path / "made_with_16", env=pendulum_env)
+    assert loaded.policy_kwargs["dff_net_arch"] == [16] and loaded.critic.dff_ensemble is not None
+    assert DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **SMALL).critic.dff_ensemble is None
+    assert DCRL_DFI.policy_defaults() == {"n_feasibility": 4}
 
 
 def test_dffs_of_their_own_size_are_a_second_ensemble_with_the_same_members(tmp_path, pendulum_data, pendulum_env) -> None:

@@ -93,17 +93,6 @@ def test_a_partial_run_under_other_settings_is_left_to_resume(toycar_file, tmp_p
     assert peers.read_result(fresh) is None and peers.read_checkpoint(fresh)["step"] == 10
 
 
-def test_the_policy_defaults_that_stored_runs_do_not_record_are_unchanged():
-    """The grid's settings record the algorithms' constructor defaults, not the policy's (store.constructor_defaults):
-    a changed policy default would leave every stored run looking current. Changing one needs that handled first."""
-    import inspect
-
-    from sb3_dcrl.common.policies import DCRLPolicy
-
-    defaults = {name: p.default for name, p in inspect.signature(DCRLPolicy).parameters.items()}
-    assert (defaults["net_arch"], defaults["n_feasibility"], defaults["dff_net_arch"]) == (None, 2, None)
-
-
 def test_the_synchronisation_waits_for_another_process_that_synchronises(toycar_file, tmp_path):
     """Two grid processes started side by side: the second must not take the first's half-copied runs for
     partial ones (it once moved one aside to superseded/)."""

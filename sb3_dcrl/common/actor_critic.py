@@ -9,6 +9,7 @@ feasibility API. Each algorithm writes its own ``_train_step``.
 
 from __future__ import annotations
 
+import copy
 import inspect
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
@@ -72,6 +73,9 @@ class DFFActorCritic(OfflineAlgorithm):
 
     #: tolerance levels, each with its twin DFFs: one for DCRL_DFG, two for DCRL_DFI
     dff_levels: ClassVar[int] = 1
+    #: ``policy_kwargs`` that the algorithm sets over its policy's signature defaults where the caller's leave
+    #: them out (:meth:`policy_defaults`); a saved model keeps the ``policy_kwargs`` it was built with
+    default_policy_kwargs: ClassVar[dict[str, Any]] = {}
     #: DCRL_DFG's next-state shortcut (:class:`~sb3_dcrl.common.distances.BatchDistances`); off here
     skip_dominated_next_queries: bool = False
 
@@ -150,7 +154,8 @@ class DFFActorCritic(OfflineAlgorithm):
             device=device,
             _init_setup_model=_init_setup_model,
         )
-        self.policy_kwargs.setdefault("n_feasibility", DFF_TWINS * self.dff_levels)
+        for name, value in self.policy_defaults().items():
+            self.policy_kwargs.setdefault(name, copy.deepcopy(value))
         if not self.trains_dff and (self.lambda_ != 0.0 or self.lambda_lr != 0.0):
             raise ValueError(
                 "A model without DFF networks (policy_kwargs n_feasibility=0) has no DFF term: it needs "
@@ -158,6 +163,12 @@ class DFFActorCritic(OfflineAlgorithm):
             )
         if _init_setup_model:
             self._setup_model()
+
+    @classmethod
+    def policy_defaults(cls) -> dict[str, Any]:
+        """The ``policy_kwargs`` the algorithm gives its policy where the caller's leave them out: twin DFFs per
+        tolerance level (``n_feasibility``), then :attr:`default_policy_kwargs`."""
+        return {"n_feasibility": DFF_TWINS * cls.dff_levels, **cls.default_policy_kwargs}
 
     # ------------------------------------------------------------------------------------------ setup
     def _constraint_kwargs(self) -> dict[str, Any]:

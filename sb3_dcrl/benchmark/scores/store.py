@@ -59,10 +59,10 @@ UNRECORDED_DEFAULTS: dict[str, dict[str, Any]] = {
             f"{POLICY_PREFIX}optimizer_kwargs": None,
             f"{POLICY_PREFIX}n_critics": 2,
             f"{POLICY_PREFIX}share_features_extractor": False,
-            f"{POLICY_PREFIX}n_feasibility": 2,
+            f"{POLICY_PREFIX}n_feasibility": 2 * levels,
             f"{POLICY_PREFIX}dff_net_arch": None,
         }
-        for name in ("DCRL_DFG", "DCRL_DFI")
+        for name, levels in (("DCRL_DFG", 1), ("DCRL_DFI", 2))
     },
     "BehaviorCloning": {"net_arch": [256, 256]},
 }
@@ -84,8 +84,9 @@ def _recorded_value(value: Any) -> tuple[bool, Any]:
 
 
 def constructor_defaults(class_name: str) -> dict[str, Any]:
-    """The default arguments of an in-package algorithm and of its ``MlpPolicy`` (named ``policy_kwargs.<name>``):
-    a changed default makes stored runs stale.
+    """The default arguments of an in-package algorithm and of its ``MlpPolicy`` (named ``policy_kwargs.<name>``:
+    the policy's signature defaults, replaced by the algorithm's ``policy_defaults()``): a changed default makes
+    stored runs stale.
 
     Recorded are the algorithm's scalar and sequence defaults (``None`` ones are left out: they stand for a value
     chosen from the data, such as ``epsilon``) and every policy default that JSON can hold, classes by name.
@@ -109,6 +110,11 @@ def constructor_defaults(class_name: str) -> dict[str, Any]:
             if name in _POLICY_ARGUMENTS or p.default is inspect.Parameter.empty:
                 continue
             keep, value = _recorded_value(p.default)
+            if keep:
+                defaults[POLICY_PREFIX + name] = value
+        # The algorithm's own policy defaults (DCRL_DFI's four DFFs) replace the signature's.
+        for name, default in getattr(cls, "policy_defaults", dict)().items():
+            keep, value = _recorded_value(default)
             if keep:
                 defaults[POLICY_PREFIX + name] = value
     return defaults
