@@ -484,6 +484,39 @@ def test_the_prdc_ablation_without_dff_networks_trains_the_same_actor_and_q(pend
     assert model.nn_timing["next_queries"] == 0 and model.nn_timing["extra_queries"] == 0
 
 
+def test_the_gated_prdc_term_pulls_only_where_the_dff_flags_the_policy() -> None:
+    """nn_action_gated: the actor loss is -(alpha / mean|Q1|) mean Q1 + lambda mean relu(F) + w mean_i(g_i gap_i),
+    g_i = 1 where max_j F_j(s_i, pi(s_i)) > 0, else 0; the gate is recorded, and bad settings are refused."""
+    env = gym.make("ToyCarTracking-v0")
+    kwargs = {"policy_kwargs": {"net_arch": [32, 32]}, "batch_size": 64, "prefetch": False, "seed": 0}
+    model = DCRL_DFG("MlpPolicy", env, dataset="toycar-p50", nn_action_weight=0.7, nn_action_gated=True, **kwargs)
+    model.learn(20)
+    batch = model.batch_distances.next_batch(64)
+    with th.no_grad():
+        actions = model.actor(batch.observations)
+        # Shift the DFFs' output so that the batch holds both kinds of state, flagged and not.
+        f_max = model.critic.q1_and_dff(batch.observations, actions)[1].max(dim=1).values
+        model.critic.ensemble.layers[-1].bias[2:] -= f_max.median()
+        q1, f_values = model.critic.q1_and_dff(batch.observations, actions)
+    f_max = f_values.max(dim=1).values
+    gate = (f_max > 0).float()
+    assert 0.0 < float(gate.mean()) < 1.0  # both kinds of state in the batch
+    nn_actions = th.as_tensor(model.replay_buffer.actions[batch.nearest.cpu().numpy(), 0])
+    gap = (actions - nn_actions).pow(2).sum(dim=1)
+    q_term = -model.alpha / q1.abs().mean() * q1.mean()
+    expected = q_term + model.lambda_ * th.relu(f_max).mean() + 0.7 * (gate * gap).mean()
+    model._train_stats.clear()
+    model._actor_step(batch)
+    assert model._train_stats["train/nn_action_gate"][0] == pytest.approx(float(gate.mean()))
+    assert model._train_stats["train/nn_action_loss"][0] == pytest.approx((gate * gap).mean().item(), rel=1e-5)
+    assert model._train_stats["train/actor_loss"][0] == pytest.approx(expected.item(), rel=1e-5, abs=1e-6)
+    with pytest.raises(ValueError, match="nn_action_gated needs DFF networks"):
+        DCRL_DFG("MlpPolicy", env, dataset="toycar-p50", nn_action_gated=True, nn_action_weight=0.0, **kwargs)
+    ablation = {**kwargs, "policy_kwargs": {"net_arch": [32, 32], "n_feasibility": 0}}
+    with pytest.raises(ValueError, match="n_feasibility=0"):
+        DCRL_DFG("MlpPolicy", env, dataset="toycar-p50", nn_action_gated=True, lambda_init=0.0, **ablation)
+
+
 @pytest.mark.parametrize("reduction", ["sum", "mean"])
 def test_prdc_term_reduces_over_the_action_as_asked(reduction: str) -> None:
     """The PRDC ablation's recorded actor loss is -(alpha / mean|Q1|) mean Q1 + w * mean_i(r(pi(s_i) - a_nn_i)^2),

@@ -65,6 +65,10 @@ class DCRL_DFG(DFFActorCritic):
     :param nn_action_reduction: how that term reduces over the action's components: ``"sum"``, the squared
         norm ``||pi(s) - a_nn||^2`` (docs/design.md), or ``"mean"``, the squared norm over the action dimension,
         as PRDC's own code and d3rlpy's take it (``mse_loss``): the same pull divided by the action dimension
+    :param nn_action_gated: apply PRDC's term only at the states where the DFF says ``pi(s)`` violates the
+        constraint (``max_j F_j + margin * epsilon > 0``, the pairs the hinged DFF term pulls), so that inside the
+        DFF's feasible zone Q alone leads; no gradient through the gate. Needs DFF networks and
+        ``nn_action_weight > 0``. Off by default (a screen's candidate: docs/dcrl_dfg.md)
     :param skip_dominated_next_queries: leave out the exact search of a next-state query whose cost cannot
         change the DFF target (the targets are the same: the networks train the same to the bit). With
         ``prefetch`` a batch drawn before a Polyak update that precedes its step (one in ``policy_delay``) has
@@ -132,6 +136,7 @@ class DCRL_DFG(DFFActorCritic):
     skip_dominated_lower_bound_queries = True  # the same training either way
     dff_lower_bound_freq = 1
     nn_action_reduction = "sum"
+    nn_action_gated = False
     search_policy_every_step = False  # the same training either way
     prefetch_draw = False  # the same training either way
     #: arguments a DCRL_DFG without DFF networks (``policy_kwargs`` ``n_feasibility=0``, lambda 0) never reads: it
@@ -147,6 +152,7 @@ class DCRL_DFG(DFFActorCritic):
         "dff_term_normalized",
         "dff_hinge",
         "dff_hinge_margin",
+        "nn_action_gated",
         "skip_dominated_next_queries",
         "skip_dominated_lower_bound_queries",
         "lambda_dual",
@@ -175,6 +181,7 @@ class DCRL_DFG(DFFActorCritic):
         dff_hinge: bool = True,
         dff_hinge_margin: float = 0.0,
         nn_action_reduction: str = "sum",
+        nn_action_gated: bool = False,
         search_policy_every_step: bool = False,
         prefetch_draw: bool = False,
         _init_setup_model: bool = True,
@@ -208,6 +215,7 @@ class DCRL_DFG(DFFActorCritic):
             )
         self.nn_action_weight = nn_action_weight
         self.nn_action_reduction = nn_action_reduction
+        self.nn_action_gated = nn_action_gated
         self.skip_dominated_next_queries = skip_dominated_next_queries
         self.dff_lower_bound_noise = dff_lower_bound_noise
         self.dff_lower_bound_uniform = dff_lower_bound_uniform
@@ -224,6 +232,11 @@ class DCRL_DFG(DFFActorCritic):
         self.prefetch_draw = prefetch_draw
         self._lower_bound_draws = 0
         super().__init__(policy, env, dataset=dataset, _init_setup_model=_init_setup_model, **kwargs)
+        if nn_action_gated and (not self.trains_dff or nn_action_weight == 0.0):
+            raise ValueError(
+                "nn_action_gated needs DFF networks (policy_kwargs n_feasibility > 0) and nn_action_weight > 0, got "
+                f"n_feasibility={self.policy_kwargs['n_feasibility']} and nn_action_weight={nn_action_weight}."
+            )
 
     def learn(
         self: SelfDCRL_DFG,
@@ -375,6 +388,11 @@ class DCRL_DFG(DFFActorCritic):
             squared = (actions - nn_actions).pow(2)
             nn_gap = squared.mean(dim=1) if self.nn_action_reduction == "mean" else squared.sum(dim=1)
         if self.nn_action_weight > 0.0:
+            if self.nn_action_gated:
+                # Where the DFF flags pi(s) as out of the data, the pairs its hinged term pulls.
+                gate = (f_max.detach() + self.dff_hinge_margin * self.epsilon_ > 0).to(nn_gap.dtype)
+                nn_gap = nn_gap * gate
+                self._record("train/nn_action_gate", gate.mean().item())
             actor_loss = actor_loss + self.nn_action_weight * nn_gap.mean()
             self._record("train/nn_action_loss", nn_gap.mean().item())
         if self.cost_action_weight > 0.0:
