@@ -71,16 +71,18 @@ UNRECORDED_DEFAULTS: dict[str, dict[str, Any]] = {
 _POLICY_ARGUMENTS = {"observation_space", "action_space", "lr_schedule"}
 
 
-def _recorded_value(value: Any) -> tuple[bool, Any]:
-    """``(True, value as stored in JSON)`` for a default worth recording, else ``(False, None)``: scalars, ``None``,
-    sequences of scalars (as lists) and classes (by their qualified name)."""
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return True, value
-    if isinstance(value, (list, tuple)) and all(isinstance(v, (bool, int, float, str)) for v in value):
-        return True, list(value)
-    if isinstance(value, type):
-        return True, f"{value.__module__}.{value.__qualname__}"
-    return False, None
+def _recorded(defaults: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """The defaults worth recording, named ``prefix + name``, as JSON stores them: scalars, ``None``, sequences of
+    scalars (as lists) and classes (by their qualified name); others are left out."""
+    recorded: dict[str, Any] = {}
+    for name, value in defaults.items():
+        if value is None or isinstance(value, (bool, int, float, str)):
+            recorded[prefix + name] = value
+        elif isinstance(value, (list, tuple)) and all(isinstance(v, (bool, int, float, str)) for v in value):
+            recorded[prefix + name] = list(value)
+        elif isinstance(value, type):
+            recorded[prefix + name] = f"{value.__module__}.{value.__qualname__}"
+    return recorded
 
 
 def constructor_defaults(class_name: str) -> dict[str, Any]:
@@ -93,30 +95,21 @@ def constructor_defaults(class_name: str) -> dict[str, Any]:
     """
     cls = in_package_classes()[class_name]
     defaults: dict[str, Any] = {}
+    empty = inspect.Parameter.empty
     # A class passes its bases' arguments through **kwargs: their defaults are its defaults too.
     for klass in reversed([k for k in cls.__mro__ if k.__module__.startswith("sb3_dcrl.")]):
-        for name, p in inspect.signature(klass).parameters.items():
-            if p.default is None or isinstance(p.default, type) or name.startswith("_"):
-                continue
-            keep, value = _recorded_value(p.default)
-            if keep:
-                defaults[name] = value
+        parameters = inspect.signature(klass).parameters.items()
+        own = {n: p.default for n, p in parameters if p.default not in (None, empty) and not n.startswith("_")}
+        defaults.update(_recorded({n: v for n, v in own.items() if not isinstance(v, type)}))
     if class_name == "DCRL_DFI":
         # DCRL_DFG options that DCRL_DFI held fixed while it subclassed DCRL_DFG: stored runs name them.
         defaults.update(nn_action_weight=0.0, skip_dominated_next_queries=False)
     policy = getattr(cls, "policy_aliases", {}).get("MlpPolicy")
     if policy is not None:
-        for name, p in inspect.signature(policy).parameters.items():
-            if name in _POLICY_ARGUMENTS or p.default is inspect.Parameter.empty:
-                continue
-            keep, value = _recorded_value(p.default)
-            if keep:
-                defaults[POLICY_PREFIX + name] = value
+        parameters = inspect.signature(policy).parameters.items()
+        signature = {n: p.default for n, p in parameters if n not in _POLICY_ARGUMENTS and p.default is not empty}
         # The algorithm's own policy defaults (DCRL_DFI's four DFFs) replace the signature's.
-        for name, default in getattr(cls, "policy_defaults", dict)().items():
-            keep, value = _recorded_value(default)
-            if keep:
-                defaults[POLICY_PREFIX + name] = value
+        defaults.update(_recorded({**signature, **getattr(cls, "policy_defaults", dict)()}, POLICY_PREFIX))
     return defaults
 
 
