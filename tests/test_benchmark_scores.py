@@ -607,38 +607,84 @@ def test_the_curves_give_each_algorithm_its_own_colour_and_one_legend_entry(monk
 
 
 def test_policy_defaults_are_recorded_and_a_changed_one_makes_a_run_stale(monkeypatch):
-    """A run stored before policy defaults were recorded stays current; a changed DFF size makes it stale, and a
-    variant that named the new size becomes the default's twin."""
+    """A run stored before policy defaults were recorded (256 x 256 DFFs, fused) is stale under the half-width
+    default, and stays current where a configuration pins the old size."""
     from sb3_dcrl.benchmark.scores.store import settings_compatible
 
     defaults = bs.constructor_defaults("DCRL_DFG")
-    assert defaults["policy_kwargs.n_feasibility"] == 2 and defaults["policy_kwargs.dff_net_arch"] is None
+    assert defaults["policy_kwargs.n_feasibility"] == 2 and defaults["policy_kwargs.dff_net_arch"] == 0.5
     assert defaults["policy_kwargs.activation_fn"] == "torch.nn.modules.activation.ReLU"
     assert bs.constructor_defaults("BehaviorCloning")["net_arch"] == [256, 256]  # a tuple default, as JSON stores it
     assert bs.constructor_defaults("DCRL_DFI")["policy_kwargs.n_feasibility"] == 4  # the algorithm's, not the signature's
+    assert bs.constructor_defaults("DCRL_DFI")["policy_kwargs.dff_net_arch"] is None  # DCRL_DFG's default only
     base = {"dataset": "d", "algo": "dcrl_dfg", "seed": 0, "steps": 10}
     current = {**base, "hyperparameters": {}, "defaults": defaults}
+    legacy = {**current, "defaults": {**defaults, "policy_kwargs.dff_net_arch": None}}
     unrecorded = {k: v for k, v in defaults.items() if not k.startswith("policy_kwargs.")}
     older = {**base, "hyperparameters": {}, "defaults": unrecorded}
-    assert settings_compatible(older, current, "DCRL_DFG")
-    smaller = {**current, "defaults": {**defaults, "policy_kwargs.dff_net_arch": [128, 128]}}
-    assert not settings_compatible(older, smaller, "DCRL_DFG")
-    assert not settings_compatible(current, smaller, "DCRL_DFG")
+    assert settings_compatible(older, legacy, "DCRL_DFG")
+    assert not settings_compatible(older, current, "DCRL_DFG")
+    assert not settings_compatible(legacy, current, "DCRL_DFG")
+    pinned = {**current, "hyperparameters": {"policy_kwargs": {"dff_net_arch": None}}}  # class_kwargs of a config
+    assert settings_compatible(older, pinned, "DCRL_DFG") and settings_compatible(legacy, pinned, "DCRL_DFG")
+    # The screen's variant named the sizes, the default a ratio: the same networks at 256 x 256, other arguments.
     variant = {**older, "algo": "dfg_dff128", "hyperparameters": {"policy_kwargs": {"dff_net_arch": [128, 128]}}}
-    assert settings_compatible(variant, smaller, "DCRL_DFG", same_algorithm=False)
+    assert settings_compatible(variant, {**current, "hyperparameters": variant["hyperparameters"]}, "DCRL_DFG", False)
     assert not settings_compatible(variant, current, "DCRL_DFG", same_algorithm=False)
     # The DFF-free ablation never reads the DFFs' size: the change leaves its runs as they are.
     ablation = {"policy_kwargs": {"n_feasibility": 0}, "nn_action_weight": 1.0}
     stored = {**older, "hyperparameters": ablation}
+    assert settings_compatible(stored, {**legacy, "hyperparameters": ablation}, "DCRL_DFG")
     assert settings_compatible(stored, {**current, "hyperparameters": ablation}, "DCRL_DFG")
-    assert settings_compatible(stored, {**smaller, "hyperparameters": ablation}, "DCRL_DFG")
     # An algorithm's own policy default (DCRL_DFG.default_policy_kwargs) is what it records.
     from sb3_dcrl import DCRL_DFG
 
-    monkeypatch.setattr(DCRL_DFG, "default_policy_kwargs", {"dff_net_arch": (128, 128)})
-    assert bs.constructor_defaults("DCRL_DFG") == smaller["defaults"]
+    monkeypatch.setattr(DCRL_DFG, "default_policy_kwargs", {})
+    assert bs.constructor_defaults("DCRL_DFG") == legacy["defaults"]
     monkeypatch.undo()
     # The report names a changed policy default, and says nothing of one recorded only since.
     changed = {"dataset": "d", "algo": "dcrl_dfg", "seed": 1, "defaults": {**defaults, "policy_kwargs.n_critics": 3}}
-    (line,) = bs.stale_defaults([changed, {**older, "seed": 2}])
+    line, unpinned = bs.stale_defaults([changed, {**older, "seed": 2}])
     assert "policy_kwargs.n_critics = 3 (now 2)" in line and "not recorded" not in line
+    assert unpinned.endswith("seed 2: not recorded: policy_kwargs.dff_net_arch")
+    # A configuration that pins the DFFs' size (class_kwargs) holds the older run current, its report too.
+    config = bs.ScoresConfig(
+        "x", ["d"], ["dcrl_dfg"], [0], 10, 5, 1, 1, class_kwargs={"DCRL_DFG": {"policy_kwargs": {"dff_net_arch": None}}}
+    )
+    assert bs.stale_defaults([{**older, "seed": 2}], config) == []
+
+
+def test_class_kwargs_pin_a_class_under_each_algorithms_own_arguments():
+    """class_kwargs reach every algorithm of the class, default, variant and ablation, under each one's own keyword
+    arguments and the configuration's algorithm_kwargs, policy_kwargs merged key by key; a peer takes none."""
+    from sb3_dcrl.benchmark.scores.config import algorithm_arguments
+
+    pin = {"policy_kwargs": {"dff_net_arch": None}, "alpha": 1.0}
+    variants = {
+        "small": {"class": "DCRL_DFG", "kwargs": {"policy_kwargs": {"dff_net_arch": [64], "n_feasibility": 1}}},
+        "bigger_alpha": {"class": "DCRL_DFG", "kwargs": {"alpha": 3.0}},
+    }
+    config = bs.ScoresConfig(
+        "x", ["d"], ["dcrl_dfg", "prdc_ablation", "small", "bigger_alpha", "bc", "iql"], [0], 10, 5, 1, 1,
+        variants=variants, class_kwargs={"DCRL_DFG": pin},
+        algorithm_kwargs={"bigger_alpha": {"policy_kwargs": {"net_arch": [32]}, "alpha": 4.0}},
+    )  # fmt: skip
+    assert algorithm_arguments("dcrl_dfg", config) == pin
+    assert algorithm_arguments("prdc_ablation", config) == {
+        "policy_kwargs": {"dff_net_arch": None, "n_feasibility": 0},
+        "alpha": 1.0,
+        "lambda_init": 0.0,
+        "lambda_lr": 0.0,
+        "nn_action_weight": 1.0,
+    }
+    assert algorithm_arguments("small", config) == {"policy_kwargs": {"dff_net_arch": [64], "n_feasibility": 1}, "alpha": 1.0}
+    assert algorithm_arguments("bigger_alpha", config) == {
+        "policy_kwargs": {"dff_net_arch": None, "net_arch": [32]},
+        "alpha": 4.0,
+    }
+    assert algorithm_arguments("bc", config) == {}
+    info = grid.DatasetInfo("d", "d", "Hopper-v5", None, (0.0, 1.0))
+    assert bs.run_settings(config, info, "dcrl_dfg", 0)["hyperparameters"] == pin
+    assert "policy_kwargs" not in bs.run_settings(config, info, "iql", 0)["hyperparameters"]
+    with pytest.raises(ValueError, match="class_kwargs names unknown classes"):
+        bs.ScoresConfig("x", ["d"], ["bc"], [0], 10, 5, 1, 1, class_kwargs={"TD3": {}})

@@ -305,6 +305,18 @@ def test_the_algorithms_policy_defaults_build_the_model_and_a_saved_model_keeps_
     assert loaded.policy_kwargs["dff_net_arch"] == [16] and loaded.critic.dff_ensemble is not None
     assert DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **SMALL).critic.dff_ensemble is None
     assert DCRL_DFI.policy_defaults() == {"n_feasibility": 4}
+    monkeypatch.undo()  # the package's default: DFFs half as wide as the critic; None fuses them with it again
+    default = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data)
+    assert default.critic.dff_ensemble is not None and default.policy_kwargs["dff_net_arch"] == 0.5
+    shapes = [tuple(layer.weight.shape) for layer in default.critic.dff_ensemble.layers]
+    assert shapes == [(2, 4, 128), (2, 128, 128), (2, 128, 1)]
+    small = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs={"net_arch": {"pi": [8], "qf": [33]}})
+    assert [tuple(layer.weight.shape) for layer in small.critic.dff_ensemble.layers] == [(2, 4, 16), (2, 16, 1)]
+    fused = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs={"dff_net_arch": None})
+    assert fused.critic.dff_ensemble is None and fused.critic.ensemble.layers[0].weight.shape == (4, 4, 256)
+    for bad, error in ((0.0, ValueError), ("half", TypeError), (True, TypeError)):
+        with pytest.raises(error, match="dff_net_arch"):
+            DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs={"dff_net_arch": bad})
 
 
 def test_dffs_of_their_own_size_are_a_second_ensemble_with_the_same_members(tmp_path, pendulum_data, pendulum_env) -> None:
@@ -313,7 +325,8 @@ def test_dffs_of_their_own_size_are_a_second_ensemble_with_the_same_members(tmp_
     kwargs = {"policy_kwargs": {"net_arch": [32, 32], "dff_net_arch": [16]}, "batch_size": 64}
     model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, seed=0, **kwargs)
     critic = model.critic
-    assert DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **SMALL).critic.dff_ensemble is None  # fused
+    fused = {**SMALL, "policy_kwargs": {"net_arch": [32, 32], "dff_net_arch": None}}
+    assert DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **fused).critic.dff_ensemble is None
     assert critic.dff_ensemble is not None and critic.ensemble.n_members == 2 and critic.dff_ensemble.n_members == 2
     assert [tuple(layer.weight.shape) for layer in critic.dff_ensemble.layers] == [(2, 4, 16), (2, 16, 1)]
     obs = th.as_tensor(pendulum_data.observations[:16])
@@ -444,7 +457,8 @@ def test_the_prdc_ablation_without_dff_networks_trains_the_same_actor_and_q(pend
     ablation.update(dff_lower_bound_noise=0.0, dff_lower_bound_state_noise=0.0)  # no sampling: the same random draws
 
     def make(n_feasibility: int) -> DCRL_DFG:
-        policy_kwargs = {"net_arch": [32, 32], "n_feasibility": n_feasibility}
+        # The DFFs fused with the Q-networks (dff_net_arch None): the members the test drops share their kernels.
+        policy_kwargs = {"net_arch": [32, 32], "n_feasibility": n_feasibility, "dff_net_arch": None}
         return DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, policy_kwargs=policy_kwargs, **ablation)
 
     def gap(model: DCRL_DFG, reference: DCRL_DFG) -> float:

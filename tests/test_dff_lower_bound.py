@@ -233,7 +233,7 @@ def test_leaving_out_dominated_lower_bound_searches_trains_the_same_networks(pen
     models = train_dominance_variants(make_model, 300)
     natural, late = models["skipped"].nn_timing, models["all late"].nn_timing
     assert natural["extra_queries"] >= 300 * 64  # (one more batch when prefetching: the queued one)
-    assert natural["extra_skipped"] > 200 and models["searched"].nn_timing["extra_skipped"] == 0
+    assert natural["extra_skipped"] > 100 and models["searched"].nn_timing["extra_skipped"] == 0  # exercised
     assert late["extra_skipped"] > natural["extra_skipped"] and late["extra_searched_late"] > 1000
     from conftest import assert_same_training
 

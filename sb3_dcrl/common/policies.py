@@ -232,13 +232,33 @@ def dff_level(dff: th.Tensor, level: int | None) -> th.Tensor:
     return dff[:, DFF_TWINS * (level - 1) : DFF_TWINS * level]
 
 
+def dff_layer_sizes(
+    dff_net_arch: list[int] | float | None, net_arch: list[int] | dict[str, list[int]] | None
+) -> list[int] | None:
+    """The DFF networks' hidden layer sizes that ``dff_net_arch`` stands for beside a policy's ``net_arch`` (``None``
+    for SB3's 256 x 256 here, a ``{"pi", "qf"}`` dictionary for the critic's ``qf``): a list as given, a number as
+    the critic's widths scaled by it (rounded, at least 1), ``None`` as ``None`` (the critic's own sizes)."""
+    if dff_net_arch is None:
+        return None
+    if isinstance(dff_net_arch, bool) or not isinstance(dff_net_arch, (int, float, list, tuple)):
+        raise TypeError(f"dff_net_arch must be a list of layer sizes, a width ratio or None, got {dff_net_arch!r}.")
+    if not isinstance(dff_net_arch, (int, float)):
+        return [int(size) for size in dff_net_arch]
+    if not dff_net_arch > 0:
+        raise ValueError(f"A dff_net_arch width ratio must be positive, got {dff_net_arch}.")
+    critic = [256, 256] if net_arch is None else net_arch["qf"] if isinstance(net_arch, dict) else net_arch
+    return [max(1, round(width * dff_net_arch)) for width in critic]
+
+
 class DCRLPolicy(TD3Policy):
     """SB3's ``TD3Policy`` with a normalising features extractor and the fused :class:`DCRLCritic`.
 
     Takes every argument of ``TD3Policy``, plus:
 
     :param n_feasibility: number of DFF networks in the critic ensemble (2 for DCRL_DFG, 4 for DCRL_DFI)
-    :param dff_net_arch: hidden layer sizes of the DFF networks (default: the critic's; see :class:`DCRLCritic`)
+    :param dff_net_arch: hidden layer sizes of the DFF networks (see :class:`DCRLCritic`), or a number: the
+        critic's widths scaled by it (``0.5``: half as wide, at least one unit; DCRL_DFG's default). ``None``: the
+        critic's sizes
     """
 
     critic: DCRLCritic  # type: ignore[assignment]
@@ -259,10 +279,14 @@ class DCRLPolicy(TD3Policy):
         n_critics: int = 2,
         share_features_extractor: bool = False,
         n_feasibility: int = 2,
-        dff_net_arch: list[int] | None = None,
+        dff_net_arch: list[int] | float | None = None,
     ) -> None:
         self.n_feasibility = n_feasibility
-        self.dff_net_arch = None if dff_net_arch is None else [int(size) for size in dff_net_arch]
+        # What the caller gave is what is saved (a ratio stays a ratio); the sizes it stands for go to the critic.
+        self.dff_sizes = dff_layer_sizes(dff_net_arch, net_arch)
+        self.dff_net_arch: list[int] | float | None = (
+            float(dff_net_arch) if isinstance(dff_net_arch, (int, float)) else self.dff_sizes
+        )
         # What the user passed is what is saved; the fused Adam default is decided here, per torch build.
         self._user_optimizer_kwargs = optimizer_kwargs
         if optimizer_kwargs is None and optimizer_class in (th.optim.Adam, th.optim.AdamW) and _fused_adam_on_cpu():
@@ -286,7 +310,7 @@ class DCRLPolicy(TD3Policy):
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> DCRLCritic:  # type: ignore[override]
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
-        return DCRLCritic(**critic_kwargs, n_feasibility=self.n_feasibility, dff_net_arch=self.dff_net_arch).to(self.device)
+        return DCRLCritic(**critic_kwargs, n_feasibility=self.n_feasibility, dff_net_arch=self.dff_sizes).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

@@ -123,6 +123,9 @@ class DCRL_DFG(DFFActorCritic):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+    #: DFFs half as wide as the Q-networks (128 x 128 beside 256 x 256): a cheaper step at the same scores and AUROC
+    #: (the throughput screen, docs/dcrl_dfg.md); ``policy_kwargs={"dff_net_arch": None}`` gives them the critic's sizes
+    default_policy_kwargs: ClassVar[dict[str, Any]] = {"dff_net_arch": 0.5}
     # Class-level defaults: a model saved before these options existed loads and trains as it did.
     dff_lower_bound_noise = 0.0
     dff_lower_bound_uniform = 0.0

@@ -45,6 +45,22 @@ def algorithm_spec(algo: str, config: ScoresConfig | None = None) -> dict[str, A
     return IN_PACKAGE_ALGORITHMS.get(algo) or peers.PEER_ALGORITHMS[algo]
 
 
+def algorithm_arguments(algo: str, config: ScoresConfig) -> dict[str, Any]:
+    """The keyword arguments an in-package algorithm or variant trains with in ``config``: the configuration's
+    ``class_kwargs`` for its class, then its own, then the configuration's ``algorithm_kwargs`` for it, each layer
+    replacing the one before key by key (``policy_kwargs`` too: a variant's ``n_feasibility`` keeps a pinned
+    ``dff_net_arch``)."""
+    spec = algorithm_spec(algo, config)
+    layers = [config.class_kwargs.get(spec["class"], {}), spec["kwargs"], config.algorithm_kwargs.get(algo, {})]
+    arguments: dict[str, Any] = {}
+    for layer in layers:
+        for name, value in layer.items():
+            if name == "policy_kwargs" and isinstance(arguments.get(name), dict) and isinstance(value, dict):
+                value = {**arguments[name], **value}
+            arguments[name] = value
+    return arguments
+
+
 def is_in_package(algo: str, config: ScoresConfig | None = None) -> bool:
     """Whether ``algo`` is trained in this process (an in-package algorithm or a variant), not by d3rlpy."""
     return algo in IN_PACKAGE_ALGORITHMS or (config is not None and algo in config.variants)
@@ -64,6 +80,9 @@ class ScoresConfig:
     :param final_evaluations: the score of a run is the mean over its last this many evaluations
     :param envs: Gymnasium id per dataset spec, where the dataset's name does not tell it
     :param algorithm_kwargs: extra keyword arguments per algorithm (in-package algorithms only)
+    :param class_kwargs: keyword arguments for every in-package algorithm and variant of a class,
+        ``{"DCRL_DFG": {...}}``, under each one's own (:func:`algorithm_arguments`): a grid run under an earlier
+        default states it here and keeps its runs when the package's default changes
     :param description: why this budget (printed in the report)
     :param variants: in-package variants defined by the configuration, ``{key: {"label", "class", "kwargs"}}``
         (``class`` one of ``DCRL_DFG``, ``DCRL_DFI``, ``BehaviorCloning``), to screen a method change
@@ -89,6 +108,7 @@ class ScoresConfig:
     final_evaluations: int = 10
     envs: dict[str, str] = field(default_factory=dict)
     algorithm_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    class_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
     description: str = ""
     variants: dict[str, dict[str, Any]] = field(default_factory=dict)
     checkpoint_every: int | None = None
@@ -104,6 +124,9 @@ class ScoresConfig:
                 )
             variant.setdefault("label", key)
             variant.setdefault("kwargs", {})
+        strange = [name for name in self.class_kwargs if name not in IN_PACKAGE_CLASSES]
+        if strange:
+            raise ValueError(f"class_kwargs names unknown classes {strange}: choose from {list(IN_PACKAGE_CLASSES)}.")
         unknown = [a for a in self.algorithms if a not in ALGORITHMS and a not in self.variants]
         if unknown:
             raise ValueError(f"Unknown algorithms {unknown}: choose from {[*ALGORITHMS, *self.variants]}.")

@@ -15,12 +15,13 @@ from sb3_dcrl.benchmark import peers
 from sb3_dcrl.benchmark.scores.config import (
     ALGORITHMS,
     ScoresConfig,
+    algorithm_arguments,
     algorithm_label,
     algorithm_spec,
     dataset_label,
     is_in_package,
 )
-from sb3_dcrl.benchmark.scores.store import constructor_defaults, is_legacy_default, unread_defaults
+from sb3_dcrl.benchmark.scores.store import constructor_defaults, flat_arguments, is_legacy_default, unread_defaults
 from sb3_dcrl.benchmark.scores.support import DFF_STATES, SUPPORT_EPISODES, read_support
 
 
@@ -279,7 +280,7 @@ def hyperparameter_table(config: ScoresConfig) -> str:
     for algo in config.algorithms:
         if is_in_package(algo, config):
             spec = algorithm_spec(algo, config)
-            values = {**spec["kwargs"], **config.algorithm_kwargs.get(algo, {})}
+            values = algorithm_arguments(algo, config)
             source = f"`sb3_dcrl` defaults of `{spec['class']}`, with these keyword arguments"
         else:
             spec = peers.PEER_ALGORITHMS[algo]
@@ -361,6 +362,8 @@ def stale_defaults(results: Sequence[dict[str, Any]], config: ScoresConfig | Non
         now = current.setdefault(class_name, constructor_defaults(class_name))
         then = result.get("defaults", {})
         unread = unread_defaults(class_name, result.get("hyperparameters", {}))  # e.g. the DFF-free ablation's
+        if config is not None:  # a default that the configuration now sets (class_kwargs) is not the class's
+            unread |= set(flat_arguments(algorithm_arguments(algo, config)))
         changed = [f"{k} = {then[k]!r} (now {v!r})" for k, v in now.items() if k in then and then[k] != v and k not in unread]
         # A default added since, at the value its class keeps for older models, changes nothing (store.settings_compatible).
         missing = [k for k in now if k not in then and k not in unread and not is_legacy_default(class_name, k, now[k])]

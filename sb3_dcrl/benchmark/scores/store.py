@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_dcrl.benchmark import peers
-from sb3_dcrl.benchmark.scores.config import ScoresConfig, algorithm_spec, is_in_package
+from sb3_dcrl.benchmark.scores.config import ScoresConfig, algorithm_arguments, algorithm_spec, is_in_package
 
 #: Marks a run folder while a process trains it: two processes on one run would mix their evaluations.
 LOCK_FILE = "running.lock"
@@ -130,7 +130,11 @@ def run_settings(config: ScoresConfig, dataset: Any, algo: str, seed: int) -> di
         "steps": config.steps,
         "eval_every": config.eval_every,
         "eval_episodes": config.eval_episodes,
-        "hyperparameters": {**spec["kwargs"], **config.algorithm_kwargs.get(algo, {})},
+        "hyperparameters": (
+            algorithm_arguments(algo, config)
+            if is_in_package(algo, config)
+            else {**spec["kwargs"], **config.algorithm_kwargs.get(algo, {})}
+        ),
         **({"defaults": defaults} if defaults else {}),
     }
 
