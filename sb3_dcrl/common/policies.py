@@ -232,11 +232,16 @@ def dff_level(dff: th.Tensor, level: int | None) -> th.Tensor:
     return dff[:, DFF_TWINS * (level - 1) : DFF_TWINS * level]
 
 
+#: The Q-networks' and actor's hidden layers when ``net_arch`` is left out: TD3+BC's and PRDC's 256 x 256 (SB3's TD3
+#: default is 400 x 300).
+DEFAULT_NET_ARCH = [256, 256]
+
+
 def dff_layer_sizes(
     dff_net_arch: list[int] | float | None, net_arch: list[int] | dict[str, list[int]] | None
 ) -> list[int] | None:
     """The DFF networks' hidden layer sizes that ``dff_net_arch`` stands for beside a policy's ``net_arch`` (``None``
-    for SB3's 256 x 256 here, a ``{"pi", "qf"}`` dictionary for the critic's ``qf``): a list as given, a number as
+    for :data:`DEFAULT_NET_ARCH`, a ``{"pi", "qf"}`` dictionary for the critic's ``qf``): a list as given, a number as
     the critic's widths scaled by it (rounded, at least 1), ``None`` as ``None`` (the critic's own sizes)."""
     if dff_net_arch is None:
         return None
@@ -246,7 +251,7 @@ def dff_layer_sizes(
         return [int(size) for size in dff_net_arch]
     if not dff_net_arch > 0:
         raise ValueError(f"A dff_net_arch width ratio must be positive, got {dff_net_arch}.")
-    critic = [256, 256] if net_arch is None else net_arch["qf"] if isinstance(net_arch, dict) else net_arch
+    critic = DEFAULT_NET_ARCH if net_arch is None else net_arch["qf"] if isinstance(net_arch, dict) else net_arch
     return [max(1, round(width * dff_net_arch)) for width in critic]
 
 
@@ -296,8 +301,7 @@ class DCRLPolicy(TD3Policy):
             observation_space,
             action_space,
             lr_schedule,
-            # TD3+BC and PRDC use 256x256 networks (SB3's TD3 default is 400x300).
-            net_arch=[256, 256] if net_arch is None else net_arch,
+            net_arch=list(DEFAULT_NET_ARCH) if net_arch is None else net_arch,
             activation_fn=activation_fn,
             features_extractor_class=features_extractor_class,
             features_extractor_kwargs=features_extractor_kwargs,
