@@ -130,11 +130,7 @@ def run_settings(config: ScoresConfig, dataset: Any, algo: str, seed: int) -> di
         "steps": config.steps,
         "eval_every": config.eval_every,
         "eval_episodes": config.eval_episodes,
-        "hyperparameters": (
-            algorithm_arguments(algo, config)
-            if is_in_package(algo, config)
-            else {**spec["kwargs"], **config.algorithm_kwargs.get(algo, {})}
-        ),
+        "hyperparameters": algorithm_arguments(algo, config),
         **({"defaults": defaults} if defaults else {}),
     }
 
