@@ -143,6 +143,38 @@ def test_a_draw_that_leaves_out_the_policy_queries_keeps_their_bounds(pendulum_d
     assert distances.search_policy_now(searched) is searched
 
 
+def test_a_split_policy_search_gives_the_same_distances_once_collected(model: DCRL_DFG) -> None:
+    """``split_policy_search``: the policy queries come in a search of their own, after the batch's others. The batch
+    holds their candidate bounds until the step collects them; then it holds what one merged search gives, exactly,
+    and needs no late search. A batch that is not the current one collects nothing."""
+    draws = [model._draw(64, False) for _ in range(2)]
+    merged = BatchDistances(model.constraint, lambda n, targets: draws[0], model.device).next_batch(64)
+    queue = iter(draws)
+    distances = PrefetchingBatchDistances(
+        model.constraint, lambda n, targets: next(queue), model.device, split_policy_search=True
+    )
+    batch = distances.next_batch(64)
+    assert not batch.policy_searched
+    th.testing.assert_close(batch.next_distances, merged.next_distances, rtol=0.0, atol=0.0)
+    assert distances.collect_policy_search(merged) is merged  # searched already
+    other = batch._replace(policy_actions=batch.policy_actions.clone())
+    assert distances.collect_policy_search(other) is other  # not the batch whose search is pending
+    collected = distances.search_policy_now(batch)
+    assert collected.policy_searched and distances.timing["policy_searched_late"] == 0
+    th.testing.assert_close(collected.policy_distances, merged.policy_distances, rtol=0.0, atol=0.0)
+    assert th.equal(collected.nearest, merged.nearest)
+    assert distances.collect_policy_search(batch) is batch  # collected once: nothing left for it
+    distances.close()
+
+
+def test_a_split_draw_without_policy_queries_leaves_nothing_to_collect(model: DCRL_DFG) -> None:
+    """A draw that does not search its policy queries has no search of them to collect, split or not."""
+    draw = model._draw(64, False)._replace(search_policy=False)
+    distances = BatchDistances(model.constraint, lambda n, targets: draw, model.device, split_policy_search=True)
+    batch = distances.next_batch(64)
+    assert not batch.policy_searched and distances.collect_policy_search(batch) is batch
+
+
 def test_a_failed_search_raises_once(pendulum_data, pendulum_env) -> None:
     """A search that fails in the worker raises in the training step, once: dropping the queued batch at the end of
     training does not raise it a second time over the first."""

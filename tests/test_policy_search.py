@@ -38,6 +38,27 @@ def test_the_policy_queries_of_critic_only_steps_are_left_out(pendulum_data, pen
     assert len(every._train_stats["train/ood_rate"]) == STEPS
 
 
+@pytest.mark.parametrize("prefetch_draw", [False, True])
+def test_the_policy_queries_searched_on_their_own_train_the_same(pendulum_data, pendulum_env, prefetch_draw) -> None:
+    """With prefetch, DCRL_DFG searches the policy queries of a batch after its other ones, and its step collects
+    them after the critic update: the training is bit-identical to one merged search, with no late search and the
+    same statistics."""
+    from conftest import assert_same_training
+
+    kwargs = {"prefetch": True, "prefetch_draw": prefetch_draw}
+    merged = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **SMALL, **kwargs)
+    assert merged.batch_distances is not None and merged.batch_distances.split_policy_search
+    merged.batch_distances.split_policy_search = False
+    merged.learn(STEPS)
+    split = train(pendulum_data, pendulum_env, **kwargs)
+    assert_same_training(merged, split, f"prefetch_draw={prefetch_draw}")
+    assert split.nn_timing["policy_searched_late"] == 0
+    for key in ("train/ood_rate", "train/mean_distance"):
+        assert split._train_stats[key] == merged._train_stats[key]
+        assert len(split._train_stats[key]) == STEPS // 2
+    assert not train(pendulum_data, pendulum_env, prefetch=False).batch_distances.split_policy_search
+
+
 def test_a_lower_bound_at_the_policy_action_searches_every_step(pendulum_data, pendulum_env) -> None:
     """Without the sampled lower bound, F(s, pi(s)) >= h(s, pi(s)) reads d(s, pi(s)) at every step."""
     model = train(pendulum_data, pendulum_env, prefetch=True, dff_lower_bound_noise=0.0, dff_lower_bound_state_noise=0.0)

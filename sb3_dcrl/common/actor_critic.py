@@ -190,13 +190,20 @@ class DFFActorCritic(OfflineAlgorithm):
         #: the epsilon in use (calibrated when ``epsilon=None``); saved with the model
         self.epsilon_ = constraint.epsilon
         self._end_training()
-        args = (constraint, self._draw, self.device, self.skip_dominated_next_queries)
+        args = (constraint, self._draw, self.device, self.skip_dominated_next_queries, self.trains_dff)
+        split = self._splits_policy_search()
         if self.prefetch:
             self.batch_distances = PrefetchingBatchDistances(
-                *args, next_distances=self.trains_dff, draw_in_worker=self._draws_in_worker()
+                *args, split_policy_search=split, draw_in_worker=self._draws_in_worker()
             )
         else:
-            self.batch_distances = BatchDistances(*args, next_distances=self.trains_dff)
+            self.batch_distances = BatchDistances(*args, split_policy_search=split)
+
+    def _splits_policy_search(self) -> bool:
+        """Whether the policy queries of a batch are searched after its other queries, for a step that collects them
+        after its critic update (:meth:`~sb3_dcrl.common.distances.BatchDistances.collect_policy_search`); only with
+        prefetch, where the worker then searches them while the critic updates. Here, never."""
+        return False
 
     def _draws_in_worker(self) -> bool:
         """Whether a prefetching model draws its next batch in the worker thread too (see

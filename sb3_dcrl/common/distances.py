@@ -15,7 +15,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 import torch as th
@@ -25,8 +25,12 @@ from sb3_dcrl.common.constraint import CandidateQuery, DatasetConstraint, set_kd
 from sb3_dcrl.common.policies import EnsembleValues
 
 #: the device tensors of a batch's search: ``d(s, pi(s))``, its nearest index, ``d(s', a')``, the extra distances
-#: and which extra pairs were left out as dominated
-_Distances = tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None, th.Tensor | None]
+#: and which extra pairs were left out as dominated; then the policy queries left to a search of their own
+#: (``split_policy_search``; the first two tensors then hold their candidate bounds and candidates), or ``None``
+_Distances = tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None, th.Tensor | None, CandidateQuery | None]
+#: ``d(s, pi(s))`` and its nearest index, on the device, from the policy queries' own search
+_PolicyDistances = tuple[th.Tensor, th.Tensor]
+_Result = TypeVar("_Result")
 
 
 #: the counters of :attr:`BatchDistances.timing`
@@ -154,6 +158,8 @@ def dominated_queries(constraint: DatasetConstraint, query: CandidateQuery, floo
 class _Pending(NamedTuple):
     draw: Future | BatchDraw
     distances: Future | _Distances
+    #: the policy queries' own search (``split_policy_search``), ``None`` when there is none
+    policy: Future | _PolicyDistances | None = None
 
 
 class BatchDistances:
@@ -168,6 +174,10 @@ class BatchDistances:
         the DFF target (its candidate bound stands in for the distance: the targets are the same)
     :param next_distances: search ``d(s', a')``, which only the DFF target reads; ``False`` (a model without a
         DFF) leaves every next-state query out and gives ``d_max``
+    :param split_policy_search: search the policy queries ``(s, pi(s))`` of a batch after its other queries, as a
+        job of their own. The distances are the same; with prefetch a step then waits only for the queries its
+        targets read, while the worker goes on with those that only its actor step reads (``d(s, pi(s))`` and the
+        nearest key): the step collects them after its critic update (:meth:`collect_policy_search`)
     """
 
     def __init__(
@@ -177,12 +187,16 @@ class BatchDistances:
         device: th.device,
         skip_dominated_next_queries: bool = False,
         next_distances: bool = True,
+        split_policy_search: bool = False,
     ) -> None:
         self.constraint = constraint
         self.draw = draw
         self.device = device
         self.skip_dominated_next_queries = skip_dominated_next_queries
         self.next_distances = next_distances
+        self.split_policy_search = split_policy_search
+        #: the current batch's policy actions and their own search, until the step collects it
+        self._policy_job: tuple[th.Tensor, Future | _PolicyDistances] | None = None
         self._step_start = time.perf_counter()
         #: how many training steps ahead of the current one the batch being drawn serves: 0, or 1 for a batch
         #: prefetched during the step before its own (a draw reads it to know which step's update it feeds)
@@ -259,6 +273,7 @@ class BatchDistances:
         """``batch`` with the exact ``d(s, pi(s))`` and nearest keys of a batch whose policy queries were left out
         (:attr:`TrainingBatch.policy_searched` ``False``), searched now within their candidate bounds, as the
         search would have; counted as waiting. A batch already exact comes back as it is."""
+        batch = self.collect_policy_search(batch)
         if batch.policy_searched:
             return batch
         bound = batch.policy_distances[:, 0].detach().cpu().numpy()
@@ -270,6 +285,18 @@ class BatchDistances:
             nearest=th.as_tensor(nearest, device=batch.nearest.device),
             policy_searched=True,
         )
+
+    def collect_policy_search(self, batch: TrainingBatch) -> TrainingBatch:
+        """``batch`` with the exact ``d(s, pi(s))`` and nearest keys of its policy queries' own search
+        (``split_policy_search``), waited for (counted as waiting); as it is when it has none."""
+        job, self._policy_job = self._policy_job, None
+        if batch.policy_searched or job is None or job[0] is not batch.policy_actions:
+            self._policy_job = job  # not this batch's (or nothing to collect): kept for the batch it serves
+            return batch
+        start = time.perf_counter()
+        distance, nearest = job[1].result() if isinstance(job[1], Future) else job[1]
+        self.timing["wait"] += time.perf_counter() - start
+        return batch._replace(policy_distances=distance[:, None], nearest=nearest, policy_searched=True)
 
     # ------------------------------------------------------------------------------------------ internals
     def _search_late(
@@ -286,13 +313,26 @@ class BatchDistances:
         self.timing["late"] += late
         return found
 
-    def _run(self, search: Callable[..., _Distances], *args: Any) -> Future | _Distances:
-        return search(*args)
+    def _run(self, job: Callable[..., _Result], *args: Any) -> Future | _Result:
+        """``job(*args)``, done now (a prefetching subclass queues it in its worker)."""
+        return job(*args)
 
     def _submit(self, draw: BatchDraw) -> _Pending:
-        """The batch's candidate bounds and exact search (:meth:`_bound_and_search`), run by :meth:`_run`: here,
-        or in the worker thread when prefetching."""
-        return _Pending(draw, self._run(self._bound_and_search, draw))
+        """The batch's candidate bounds and exact search (:meth:`_bound_and_search`), then its policy queries' own
+        (``split_policy_search``), run by :meth:`_run`: here, or in the worker thread when prefetching."""
+        searched = self._run(self._bound_and_search, draw)
+        return _Pending(draw, searched, self._run(self._search_policy, searched) if self.split_policy_search else None)
+
+    def _search_policy(self, searched: Future | _Distances) -> _PolicyDistances | None:
+        """The exact search of the policy queries that :meth:`_bound_and_search` left to their own (timed), once
+        it has finished (the worker runs its jobs in order); ``None`` when it left none."""
+        query = (searched.result() if isinstance(searched, Future) else searched)[5]
+        if query is None:
+            return None
+        start = time.perf_counter()
+        distances, nearest = self.constraint.refine(*query)
+        self.timing["compute"] += time.perf_counter() - start
+        return th.as_tensor(distances, device=self.device), th.as_tensor(nearest, device=self.device)
 
     def _bound_and_search(self, draw: BatchDraw) -> _Distances:
         """Candidate bounds of a batch's queries (on the training device), then their exact search."""
@@ -337,7 +377,10 @@ class BatchDistances:
         if policy_skip is not None:
             timing["policy_skipped"] += int(policy_skip.sum())
         args = (policy_query, next_query, outside_query, inside.cpu().numpy(), outside.cpu().numpy(), next_bounds, searched)
-        return (*self._search(*args, extra_query, extra_skip, policy_skip), extra_skipped)
+        # A split search leaves the policy queries a step reads to a job of their own (:meth:`_search_policy`).
+        split = self.split_policy_search and policy_skip is None
+        d_policy, nearest, d_next, d_extra = self._search(*args, extra_query, extra_skip, policy_skip, split)
+        return d_policy, nearest, d_next, d_extra, extra_skipped, policy_query if split else None
 
     def _undominated(
         self, next_dff: th.Tensor, inside: th.Tensor, outside: th.Tensor, next_query: CandidateQuery
@@ -371,9 +414,11 @@ class BatchDistances:
         extra_query: CandidateQuery | None,
         extra_skip: np.ndarray | None = None,
         policy_skip: np.ndarray | None = None,
+        leave_policy: bool = False,
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None]:
         """Exact ``d(s, pi(s))``, its nearest dataset index, ``d(s', a')`` and the extra distances; timed.
-        The policy queries in ``policy_skip`` are left out: they keep their candidate bounds and candidates.
+        The policy queries in ``policy_skip`` are left out: they keep their candidate bounds and candidates;
+        ``leave_policy`` leaves them all out of this search, uncounted (a search of their own follows).
 
         ``next_bounds`` are the candidate bounds of all in-dataset next states, ``searched`` those of
         them in ``next_query``; the others are dominated and keep their bound (see :meth:`_undominated`).
@@ -383,12 +428,18 @@ class BatchDistances:
         start = time.perf_counter()
         constraint = self.constraint
         # One search for the policy's and the next states' queries (a call has a fixed cost).
-        n_policy = len(policy_query.bound)
-        merged = CandidateQuery(*(np.concatenate([p, q]) for p, q in zip(policy_query, next_query, strict=True)))
+        n_policy = 0 if leave_policy else len(policy_query.bound)
+        merged = next_query
+        if not leave_policy:
+            merged = CandidateQuery(*(np.concatenate([p, q]) for p, q in zip(policy_query, next_query, strict=True)))
         skip = None
         if policy_skip is not None:
             skip = np.concatenate([policy_skip, np.zeros(len(next_query.bound), dtype=bool)])
         distances, nearest_all = constraint.refine(*merged, skip=skip)
+        if leave_policy:
+            distances = np.concatenate([policy_query.bound.astype(np.float32), distances])
+            nearest_all = np.concatenate([policy_query.nearest.astype(np.int64), nearest_all])
+            n_policy = len(policy_query.bound)
         d_next = np.zeros(len(inside), dtype=np.float32)
         d_inside = next_bounds.astype(np.float32)
         d_inside[searched] = distances[n_policy:]
@@ -415,8 +466,11 @@ class BatchDistances:
         found = pending.distances.result() if isinstance(pending.distances, Future) else pending.distances
         draw = pending.draw.result() if isinstance(pending.draw, Future) else pending.draw
         self.timing["wait"] += time.perf_counter() - wait_start
-        d_policy, nearest, d_next, d_extra, extra_skipped = found
+        d_policy, nearest, d_next, d_extra, extra_skipped, left_policy = found
         samples, actions = draw.samples, draw.actions
+        # The policy queries' own search, if any, until the step collects it (collect_policy_search).
+        policy_job = pending.policy if left_policy is not None else None
+        self._policy_job = None if policy_job is None else (actions.policy, policy_job)
         extra_distances = None
         if d_extra is not None:
             extra_distances = d_extra.reshape(len(draw.extra_actions), len(samples.rewards), 1)  # type: ignore[arg-type]
@@ -438,7 +492,7 @@ class BatchDistances:
             extra_actions=draw.extra_actions,
             extra_observations=draw.extra_observations,
             extra_skipped=extra_skipped,
-            policy_searched=draw.search_policy,
+            policy_searched=draw.search_policy and left_policy is None,
         )
 
 
@@ -473,7 +527,9 @@ class PrefetchingBatchDistances(BatchDistances):
         # Queue the next batch's queries (and its draw): they run while this step's networks update.
         if self.draws_in_worker:
             drawn = self._in_worker(self._draw_ahead, batch_size)
-            self._pending = _Pending(drawn, self._in_worker(self._search_drawn, drawn))
+            searched = self._in_worker(self._search_drawn, drawn)
+            policy = self._in_worker(self._search_policy, searched) if self.split_policy_search else None
+            self._pending = _Pending(drawn, searched, policy)
         else:
             self._pending = self._submit(self._draw_ahead(batch_size))
         return self._result(current)
@@ -487,13 +543,13 @@ class PrefetchingBatchDistances(BatchDistances):
     def close(self) -> None:
         # The queued batch is dropped: wait for the worker, but raise nothing of its (a failed search of the
         # current batch has raised in the step already; here it would only hide that error under a second one).
-        self._pending = None
+        self._pending = self._policy_job = None
         if self._executor is not None:
             self._executor.shutdown(wait=True)
             self._executor = None
 
-    def _run(self, search: Callable[..., _Distances], *args: Any) -> Future | _Distances:
-        return self._in_worker(search, *args)
+    def _run(self, job: Callable[..., _Result], *args: Any) -> Future | _Result:
+        return self._in_worker(job, *args)
 
     def _in_worker(self, job: Callable[..., Any], *args: Any) -> Future:
         """``job(*args)`` queued in the worker thread (one, so jobs run in the order queued)."""

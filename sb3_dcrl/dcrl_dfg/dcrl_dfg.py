@@ -258,6 +258,11 @@ class DCRL_DFG(DFFActorCritic):
         draw = self._with_lower_bound(super()._draw(batch_size, with_target_values))
         return draw._replace(search_policy=self._reads_policy_distances(draw))
 
+    def _splits_policy_search(self) -> bool:
+        # Only the actor step reads d(s, pi(s)) and its nearest key (and a lower bound at pi(s), which asks for them
+        # first): with prefetch, their search goes on in the worker while the critic updates.
+        return self.prefetch
+
     def _draws_in_worker(self) -> bool:
         # The step itself draws no random numbers: the worker's draws take torch's in the same order.
         return self.prefetch_draw
@@ -353,6 +358,7 @@ class DCRL_DFG(DFFActorCritic):
         self.critic.optimizer.step()
 
         self._record("train/critic_loss", critic_loss.item())
+        batch = self.batch_distances.collect_policy_search(batch)  # searched in the worker meanwhile, if split
         if batch.policy_searched:  # else candidate bounds, not distances
             self._record("train/mean_distance", batch.policy_distances.mean().item())
             self._record("train/ood_rate", (policy_cost > 0).float().mean().item())
