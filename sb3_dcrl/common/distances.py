@@ -427,7 +427,8 @@ class BatchDistances:
         which spares the long searches of pairs far from the data."""
         start = time.perf_counter()
         constraint = self.constraint
-        # One search for the policy's and the next states' queries (a call has a fixed cost).
+        # One search for the policy's and the next states' queries (a call has a fixed cost), or for the next
+        # states' alone when the policy's get their own.
         n_policy = 0 if leave_policy else len(policy_query.bound)
         merged = next_query
         if not leave_policy:
