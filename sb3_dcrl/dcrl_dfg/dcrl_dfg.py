@@ -361,7 +361,8 @@ class DCRL_DFG(DFFActorCritic):
         batch = self.batch_distances.collect_policy_search(batch)  # searched in the worker meanwhile, if split
         if batch.policy_searched:  # else candidate bounds, not distances
             self._record("train/mean_distance", batch.policy_distances.mean().item())
-            self._record("train/ood_rate", (policy_cost > 0).float().mean().item())
+            # From the collected distances: the policy_cost above holds candidate bounds where the search was split.
+            self._record("train/ood_rate", (cost(batch.policy_distances) > 0).float().mean().item())
 
         # Delayed actor update, then Polyak update of the target networks.
         if self._n_updates % self.policy_delay == 0:
