@@ -59,6 +59,21 @@ def test_the_policy_queries_searched_on_their_own_train_the_same(pendulum_data, 
     assert not train(pendulum_data, pendulum_env, prefetch=False).batch_distances.split_policy_search
 
 
+def test_the_split_search_records_distances_not_bounds(pendulum_data, pendulum_env) -> None:
+    """With loose candidate bounds (no candidate lists, no trajectory neighbours), a statistic read before the split
+    search is collected would hold those bounds, not the distances: ``train/ood_rate`` and ``train/mean_distance``
+    must still equal the merged search's (reading ``train/ood_rate`` from the bounds fails here; on the default
+    lists the bounds of this small dataset give the same count)."""
+    loose = {"prefetch": True, "candidate_neighbours": 0, "neighbour_window": 0}
+    merged = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **SMALL, **loose)
+    assert merged.batch_distances is not None
+    merged.batch_distances.split_policy_search = False
+    merged.learn(STEPS)
+    split = train(pendulum_data, pendulum_env, **loose)
+    for key in ("train/ood_rate", "train/mean_distance"):
+        assert split._train_stats[key] == merged._train_stats[key], key
+
+
 def test_a_lower_bound_at_the_policy_action_searches_every_step(pendulum_data, pendulum_env) -> None:
     """Without the sampled lower bound, F(s, pi(s)) >= h(s, pi(s)) reads d(s, pi(s)) at every step."""
     model = train(pendulum_data, pendulum_env, prefetch=True, dff_lower_bound_noise=0.0, dff_lower_bound_state_noise=0.0)
