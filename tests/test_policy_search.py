@@ -17,16 +17,20 @@ def train(data, env, **kwargs) -> DCRL_DFG:
 
 @pytest.mark.parametrize("prefetch", [False, True])
 @pytest.mark.parametrize("policy_delay", [2, 3])
-def test_the_policy_queries_of_critic_only_steps_are_left_out(pendulum_data, pendulum_env, prefetch, policy_delay) -> None:
+@pytest.mark.parametrize("lower_bound_freq", [1, 2])
+def test_the_policy_queries_of_critic_only_steps_are_left_out(
+    pendulum_data, pendulum_env, prefetch, policy_delay, lower_bound_freq
+) -> None:
     """With the sampled lower bound (the default), only actor steps read d(s, pi(s)) and its nearest key: the
     other steps' policy queries are not searched, no actor step has to search its own late (its draw knew which
-    step it serves, prefetched or not), and the training is bit-identical to searching every step."""
+    step it serves, prefetched or not), and the training is bit-identical to searching every step. A batch that
+    ``dff_lower_bound_freq`` leaves without its sampled pairs carries no lower bound, so it reads them no more."""
     from conftest import assert_same_training
 
-    kwargs = {"prefetch": prefetch, "policy_delay": policy_delay}
+    kwargs = {"prefetch": prefetch, "policy_delay": policy_delay, "dff_lower_bound_freq": lower_bound_freq}
     every = train(pendulum_data, pendulum_env, search_policy_every_step=True, **kwargs)
     needed = train(pendulum_data, pendulum_env, **kwargs)
-    assert_same_training(every, needed, f"prefetch={prefetch}, policy_delay={policy_delay}")
+    assert_same_training(every, needed, f"prefetch={prefetch}, policy_delay={policy_delay}, freq={lower_bound_freq}")
     critic_only = STEPS - STEPS // policy_delay
     assert every.nn_timing["policy_skipped"] == 0
     # Prefetching also searches the batch of the step after the last, dropped when learn() returns.

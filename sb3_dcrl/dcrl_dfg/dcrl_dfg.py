@@ -275,17 +275,22 @@ class DCRL_DFG(DFFActorCritic):
             return True
         assert self.batch_distances is not None
         serves = self._n_updates + self.batch_distances.steps_ahead
-        return serves % self.policy_delay == 0 or self._lower_bound_at_policy(draw.extra_actions)
+        return serves % self.policy_delay == 0 or self._lower_bound_at_policy()
 
-    def _lower_bound_at_policy(self, extra_actions: th.Tensor | None) -> bool:
-        """Whether a batch with these sampled lower-bound actions enforces ``F >= h`` at ``pi(s)`` itself."""
-        return self.trains_dff and extra_actions is None and self.dff_lower_bound_coef > 0.0
+    def _samples_lower_bound(self) -> bool:
+        """Whether the lower bound ``F >= h`` is enforced at sampled pairs (noise or uniform actions, noisy states)."""
+        return max(self.dff_lower_bound_noise, self.dff_lower_bound_uniform, self.dff_lower_bound_state_noise) > 0.0
+
+    def _lower_bound_at_policy(self) -> bool:
+        """Whether the batches enforce ``F >= h`` at ``pi(s)`` itself: no sampled pairs (with them, a batch that
+        ``dff_lower_bound_freq`` leaves without its sampled pairs carries no lower bound at all)."""
+        return self.trains_dff and self.dff_lower_bound_coef > 0.0 and not self._samples_lower_bound()
 
     def _with_lower_bound(self, draw: BatchDraw) -> BatchDraw:
         """``draw`` with the sampled lower-bound actions and states, if this batch carries them."""
         if not self.trains_dff:
             return draw  # no DFF, no lower bound
-        if max(self.dff_lower_bound_noise, self.dff_lower_bound_uniform, self.dff_lower_bound_state_noise) == 0.0:
+        if not self._samples_lower_bound():
             return draw  # the lower bound at pi(s), whose distance the batch has
         self._lower_bound_draws += 1
         if (self._lower_bound_draws - 1) % self.dff_lower_bound_freq:
@@ -321,7 +326,7 @@ class DCRL_DFG(DFFActorCritic):
                 next_values = self._target_values(batch.next_observations, batch.next_actions, batch.dff_next_actions)
             next_q = next_values.q.min(dim=1, keepdim=True).values
             target_q = batch.rewards + (1.0 - batch.dones) * self.gamma * next_q
-            if self._lower_bound_at_policy(batch.extra_actions):
+            if self._lower_bound_at_policy():
                 batch = self.batch_distances.search_policy_now(batch)  # the lower bound at pi(s) reads them
             policy_cost = cost(batch.policy_distances)
             if self.trains_dff:
