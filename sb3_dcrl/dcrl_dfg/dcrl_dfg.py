@@ -277,6 +277,7 @@ class DCRL_DFG(DFFActorCritic):
         serves = self._n_updates + self.batch_distances.steps_ahead
         return serves % self.policy_delay == 0 or self._lower_bound_at_policy()
 
+    @property
     def _samples_lower_bound(self) -> bool:
         """Whether the lower bound ``F >= h`` is enforced at sampled pairs (noise or uniform actions, noisy states)."""
         return max(self.dff_lower_bound_noise, self.dff_lower_bound_uniform, self.dff_lower_bound_state_noise) > 0.0
@@ -284,13 +285,13 @@ class DCRL_DFG(DFFActorCritic):
     def _lower_bound_at_policy(self) -> bool:
         """Whether the batches enforce ``F >= h`` at ``pi(s)`` itself: no sampled pairs (with them, a batch that
         ``dff_lower_bound_freq`` leaves without its sampled pairs carries no lower bound at all)."""
-        return self.trains_dff and self.dff_lower_bound_coef > 0.0 and not self._samples_lower_bound()
+        return self.trains_dff and self.dff_lower_bound_coef > 0.0 and not self._samples_lower_bound
 
     def _with_lower_bound(self, draw: BatchDraw) -> BatchDraw:
         """``draw`` with the sampled lower-bound actions and states, if this batch carries them."""
         if not self.trains_dff:
             return draw  # no DFF, no lower bound
-        if not self._samples_lower_bound():
+        if not self._samples_lower_bound:
             return draw  # the lower bound at pi(s), whose distance the batch has
         self._lower_bound_draws += 1
         if (self._lower_bound_draws - 1) % self.dff_lower_bound_freq:
