@@ -27,7 +27,7 @@ from stable_baselines3.common.logger import configure
 
 from sb3_dcrl import DCRL_DFG
 from sb3_dcrl.benchmark.throughput import fill_replay_buffer
-from sb3_dcrl.common.distances import BatchDistances, TrainingBatch
+from sb3_dcrl.common.distances import BatchDistances, BatchDraw, TrainingBatch
 from sb3_dcrl.datasets import load_dataset
 
 
@@ -65,6 +65,35 @@ def timed(totals: dict[str, float], name: str, function: Any, inside: list[str])
     return wrapper
 
 
+def replayed_model(
+    env: gym.Env, data: Any, init_model: str | None, model_kwargs: dict[str, Any], total_steps: int, n_draws: int = 0
+) -> tuple[DCRL_DFG, BatchDistances, list[BatchDraw]]:
+    """A DCRL_DFG set up to train (loaded from ``init_model``, else fresh with seed 0; ``prefetch=False`` on the CPU
+    unless ``model_kwargs`` say otherwise) whose batches were searched beforehand (:class:`ReplayedBatches`): its
+    steps hold the networks alone. Also its own search, and ``n_draws`` draws made with it before those batches."""
+    kwargs = {"prefetch": False, "device": "cpu", **model_kwargs}
+    if init_model:
+        dfg = DCRL_DFG.load(init_model, env=env, dataset=data, **kwargs)
+    else:
+        dfg = DCRL_DFG("MlpPolicy", env, dataset=data, seed=0, **kwargs)
+    dfg._setup_learn(total_steps)
+    search = dfg.batch_distances
+    assert search is not None
+    draws = [search.draw(dfg.batch_size, False) for _ in range(n_draws)]
+    batches = [search.next_batch(dfg.batch_size) for _ in range(50)]
+    dfg.batch_distances = ReplayedBatches(batches, dfg.constraint, search.draw, dfg.device)
+    return dfg, search, draws
+
+
+def train_steps(dfg: DCRL_DFG, n_steps: int) -> float:
+    """Seconds of ``n_steps`` training steps of ``dfg`` (set up by :func:`replayed_model`)."""
+    start = time.perf_counter()
+    for _ in range(n_steps):
+        dfg._n_updates += 1
+        dfg._train_step(dfg.batch_size)
+    return time.perf_counter() - start
+
+
 def td3_model(env: gym.Env, data: Any) -> TD3:
     """SB3's TD3 as the throughput benchmark builds it: its replay buffer holds the dataset."""
     td3 = TD3("MlpPolicy", env, buffer_size=len(data), batch_size=256, policy_kwargs={"net_arch": [256, 256]}, seed=0)
@@ -86,19 +115,12 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(1)
     env, data = gym.make(args.env), load_dataset(args.dataset)
-    kwargs = {"prefetch": False, "device": "cpu", **json.loads(args.model_kwargs)}
-    if args.init_model:
-        dfg = DCRL_DFG.load(args.init_model, env=env, dataset=data, **kwargs)
-    else:
-        dfg = DCRL_DFG("MlpPolicy", env, dataset=data, seed=0, **kwargs)
-    dfg._setup_learn(args.steps * args.rounds * 2)
-    search = dfg.batch_distances
-    assert search is not None
-    batches = [search.next_batch(dfg.batch_size) for _ in range(50)]
-    dfg.batch_distances = ReplayedBatches(batches, dfg.constraint, search.draw, dfg.device)
+    model_kwargs = json.loads(args.model_kwargs)
+    dfg, _, _ = replayed_model(env, data, args.init_model, model_kwargs, args.steps * args.rounds * 2)
     totals: dict[str, float] = defaultdict(float)
     inside: list[str] = []
     dfg._draw = timed(totals, "draw: sample, pi(s), target actions, lower-bound pairs", dfg._draw, inside)  # type: ignore[method-assign]
+    assert dfg.batch_distances is not None
     dfg.batch_distances.draw = dfg._draw
     dfg._target_values = timed(totals, "targets", dfg._target_values, inside)  # type: ignore[method-assign]
     dfg._actor_step = timed(totals, "actor step", dfg._actor_step, inside)  # type: ignore[method-assign]
@@ -108,11 +130,7 @@ def main() -> None:
     td3 = td3_model(env, data)
     seconds = {"dcrl_dfg": 0.0, "td3": 0.0}
     for _ in range(args.rounds):
-        start = time.perf_counter()
-        for _ in range(args.steps):
-            dfg._n_updates += 1
-            dfg._train_step(dfg.batch_size)
-        seconds["dcrl_dfg"] += time.perf_counter() - start
+        seconds["dcrl_dfg"] += train_steps(dfg, args.steps)
         start = time.perf_counter()
         td3.train(gradient_steps=args.steps, batch_size=256)
         seconds["td3"] += time.perf_counter() - start

@@ -21,14 +21,12 @@ import threading
 import time
 from multiprocessing.sharedctypes import Synchronized
 from pathlib import Path
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch as th
-from step_parts import ReplayedBatches, td3_model
+from step_parts import replayed_model, td3_model, train_steps
 
-from sb3_dcrl import DCRL_DFG
 from sb3_dcrl.common.distances import BatchDistances, BatchDraw
 from sb3_dcrl.datasets import load_dataset
 
@@ -54,25 +52,11 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(1)
     env, data = gym.make(args.env), load_dataset(args.dataset)
-    kwargs: dict[str, Any] = {"prefetch": False, "device": "cpu"}
-    if args.init_model:
-        dfg = DCRL_DFG.load(args.init_model, env=env, dataset=data, **kwargs)
-    else:
-        dfg = DCRL_DFG("MlpPolicy", env, dataset=data, seed=0, **kwargs)
-    dfg._setup_learn(10_000)
-    search = dfg.batch_distances
-    assert search is not None
-    draws = [search.draw(dfg.batch_size, False) for _ in range(20)]
-    batches = [search.next_batch(dfg.batch_size) for _ in range(50)]
-    dfg.batch_distances = ReplayedBatches(batches, dfg.constraint, search.draw, dfg.device)
+    dfg, search, draws = replayed_model(env, data, args.init_model, {}, 10_000, n_draws=20)
     td3 = td3_model(env, data)
 
     def loop_ms() -> float:
-        start = time.perf_counter()
-        for _ in range(args.steps):
-            dfg._n_updates += 1
-            dfg._train_step(dfg.batch_size)
-        return 1e3 * (time.perf_counter() - start) / args.steps
+        return 1e3 * train_steps(dfg, args.steps) / args.steps
 
     start = time.perf_counter()
     for draw in draws:
