@@ -67,6 +67,8 @@ def train_dominance_variants(make_model, steps: int) -> dict:
 
             def optimistic(batch_size, with_target_values, draw=draw):
                 drawn = draw(batch_size, with_target_values)
+                if drawn.extra_floor is None:  # a batch that dff_lower_bound_freq leaves without the lower bound
+                    return drawn
                 return drawn._replace(extra_floor=th.full_like(drawn.extra_floor, float("inf")))
 
             model.batch_distances.draw = optimistic

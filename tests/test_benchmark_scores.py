@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import stat
@@ -652,6 +653,30 @@ def test_policy_defaults_are_recorded_and_a_changed_one_makes_a_run_stale(monkey
         "x", ["d"], ["dcrl_dfg"], [0], 10, 5, 1, 1, class_kwargs={"DCRL_DFG": {"policy_kwargs": {"dff_net_arch": None}}}
     )
     assert bs.stale_defaults([{**older, "seed": 2}], config) == []
+
+
+def test_the_100k_grids_pin_the_defaults_their_runs_trained_with():
+    """cpu-100k and every configuration built on it train DCRL_DFG as their stored runs did (256 x 256 DFFs, the
+    sampled lower bound on every batch) after the class's defaults changed; a screen's variant keeps its own."""
+    from sb3_dcrl import DCRL_DFG
+    from sb3_dcrl.benchmark.scores.config import algorithm_arguments
+
+    assert inspect.signature(DCRL_DFG).parameters["dff_lower_bound_freq"].default == 2
+    assert DCRL_DFG.default_policy_kwargs["dff_net_arch"] == 0.5
+    for name in ("cpu-100k", "cpu-100k-seeds", "screen-hinge", "screen-lower-bound-freq"):
+        config = bs.load_config(name)
+        for algo in ("dcrl_dfg", "dfg_plain"):
+            if algo in config.algorithms:
+                arguments = algorithm_arguments(algo, config)
+                assert arguments["dff_lower_bound_freq"] == 1 and arguments["policy_kwargs"]["dff_net_arch"] is None
+    screen = bs.load_config("screen-lower-bound-freq")
+    assert algorithm_arguments("dfg_dff128", screen)["dff_lower_bound_freq"] == 1
+    assert algorithm_arguments("dfg_dff128_lbf2", screen) == {
+        "policy_kwargs": {"dff_net_arch": [128, 128]},
+        "dff_lower_bound_freq": 2,
+    }
+    # The unpinned configurations run the package's defaults.
+    assert "dff_lower_bound_freq" not in algorithm_arguments("dcrl_dfg", bs.load_config("quick"))
 
 
 def test_class_kwargs_pin_a_class_under_each_algorithms_own_arguments():

@@ -232,8 +232,9 @@ def test_leaving_out_dominated_lower_bound_searches_trains_the_same_networks(pen
 
     models = train_dominance_variants(make_model, 300)
     natural, late = models["skipped"].nn_timing, models["all late"].nn_timing
-    assert natural["extra_queries"] >= 300 * 64  # (one more batch when prefetching: the queued one)
-    assert natural["extra_skipped"] > 100 and models["searched"].nn_timing["extra_skipped"] == 0  # exercised
+    # One batch in dff_lower_bound_freq carries the pairs (one more when prefetching: the queued one).
+    assert natural["extra_queries"] >= 300 // models["skipped"].dff_lower_bound_freq * 64
+    assert natural["extra_skipped"] > 20 and models["searched"].nn_timing["extra_skipped"] == 0  # exercised
     assert late["extra_skipped"] > natural["extra_skipped"] and late["extra_searched_late"] > 1000
     from conftest import assert_same_training
 
@@ -272,15 +273,11 @@ def test_a_lower_bound_every_second_step_weighs_it_twice(pendulum_data, pendulum
     assert seen == [1.0, 0.0, 1.0, 0.0, 1.0, 0.0]
     with pytest.raises(ValueError, match="dff_lower_bound_freq"):
         DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_freq=0)
-    with pytest.raises(ValueError, match="sampled"):
-        DCRL_DFG(
-            "MlpPolicy",
-            pendulum_env,
-            dataset=pendulum_data,
-            dff_lower_bound_freq=2,
-            dff_lower_bound_noise=0.0,
-            dff_lower_bound_state_noise=0.0,
-        )
+    # Without sampled pairs the bound sits at pi(s) on every batch, at its own coefficient, whatever the value.
+    seen.clear()
+    unsampled = {**kwargs, "dff_lower_bound_noise": 0.0, "dff_lower_bound_state_noise": 0.0}
+    DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_freq=2, **unsampled).learn(4)
+    assert seen == [0.5, 0.5, 0.5, 0.5]
 
 
 def _without(path, out, names):
@@ -298,13 +295,14 @@ def test_the_hinge_is_the_default_and_a_model_saved_before_an_option_loads_as_it
 ):
     model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, **SMALL)
     assert model.dff_hinge is True and DCRL_DFG.legacy_defaults()["dff_hinge"] is False
+    assert model.dff_lower_bound_freq == 2 and DCRL_DFG.legacy_defaults()["dff_lower_bound_freq"] == 1
     model.save(tmp_path / "now.zip")
     assert DCRL_DFG.load(tmp_path / "now.zip", env=pendulum_env).dff_hinge is True
     # SB3 would build the older model with today's defaults; it takes the values it trained with instead.
-    _without(tmp_path / "now.zip", tmp_path / "older.zip", {"dff_hinge", "dff_lower_bound_noise"})
+    _without(tmp_path / "now.zip", tmp_path / "older.zip", {"dff_hinge", "dff_lower_bound_noise", "dff_lower_bound_freq"})
     for path in (tmp_path / "older.zip", tmp_path / "older"):  # SB3 also finds the file without its suffix
         older = DCRL_DFG.load(path, env=pendulum_env)
-        assert older.dff_hinge is False and older.dff_lower_bound_noise == 0.0
+        assert older.dff_hinge is False and older.dff_lower_bound_noise == 0.0 and older.dff_lower_bound_freq == 1
         assert older.dff_lower_bound_state_noise == model.dff_lower_bound_state_noise == 1.0  # saved: kept
     with (tmp_path / "older.zip").open("rb") as stream:
         assert DCRL_DFG.load(stream, env=pendulum_env).dff_hinge is False

@@ -104,10 +104,11 @@ class DCRL_DFG(DFFActorCritic):
         step's own DFF values, which searches the few that no longer hold: the loss is the same to the bit
         (its term is ``relu(h - F_j)^2 = 0`` there either way), and most searches far from the data go
         (docs/dcrl_dfg.md)
-    :param dff_lower_bound_freq: enforce the sampled lower bound on one step in this many (1: every step), its
+    :param dff_lower_bound_freq: enforce the sampled lower bound on one batch in this many (1: every batch), its
         term weighted this many times more there, so that the objective is the same on average: fewer DFF passes
-        and searches per step, to trade against the DFF's quality (needs the sampled lower bound; measured:
-        docs/dcrl_dfg.md)
+        and searches per step. The default 2 scored no lower than 1 at the same AUROC and a faster step (its screen:
+        docs/dcrl_dfg.md). Without sampled pairs (every lower-bound noise 0) the bound at ``pi(s)`` is on every batch
+        whatever this value
     :param search_policy_every_step: search the exact ``d(s, pi(s))`` and its nearest key at every step. By default
         (``False``) they are searched for the steps that read them: the actor's (one in ``policy_delay``), and any
         whose DFF lower bound sits at ``pi(s)``; on the others only the statistics ``train/ood_rate`` and
@@ -180,7 +181,7 @@ class DCRL_DFG(DFFActorCritic):
         lambda_dual: str = "dff",
         lambda_ood_target: float = 0.05,
         skip_dominated_lower_bound_queries: bool = True,
-        dff_lower_bound_freq: int = 1,
+        dff_lower_bound_freq: int = 2,
         dff_hinge: bool = True,
         dff_hinge_margin: float = 0.0,
         nn_action_reduction: str = "sum",
@@ -204,12 +205,8 @@ class DCRL_DFG(DFFActorCritic):
                 f"cost_action_weight must be >= 0 and lambda_dual 'dff' or 'ood_rate', got {cost_action_weight}, "
                 f"{lambda_dual!r}."
             )
-        sampled_bound = max(dff_lower_bound_noise, dff_lower_bound_uniform, dff_lower_bound_state_noise) > 0.0
-        if dff_lower_bound_freq < 1 or (dff_lower_bound_freq > 1 and not sampled_bound):
-            raise ValueError(
-                f"dff_lower_bound_freq must be >= 1, and 1 unless the lower bound is sampled (dff_lower_bound_noise, "
-                f"dff_lower_bound_uniform or dff_lower_bound_state_noise > 0), got {dff_lower_bound_freq}."
-            )
+        if dff_lower_bound_freq < 1:
+            raise ValueError(f"dff_lower_bound_freq must be >= 1, got {dff_lower_bound_freq}.")
         if not 0.0 <= dff_hinge_margin <= 1.0 or (dff_hinge_margin > 0.0 and not dff_hinge):
             raise ValueError(f"dff_hinge_margin must be in [0, 1], and 0 unless dff_hinge=True, got {dff_hinge_margin}.")
         if dff_hinge_margin > 0.0 and kwargs.get("cost_kind", "value") != "value":
@@ -341,9 +338,9 @@ class DCRL_DFG(DFFActorCritic):
                 if batch.extra_observations is not None:
                     bound_obs = batch.extra_observations[0]
                 # One batch in dff_lower_bound_freq carries the sampled bound, weighted that many times.
-                bound_coef = self.dff_lower_bound_coef * self.dff_lower_bound_freq
-                if self.dff_lower_bound_freq > 1 and batch.extra_actions is None:
-                    bound_coef = 0.0
+                bound_coef = self.dff_lower_bound_coef
+                if self._samples_lower_bound:
+                    bound_coef *= self.dff_lower_bound_freq if batch.extra_actions is not None else 0.0
 
         # Critic and DFF update: the fused ensemble at the dataset pairs, its DFFs at the lower-bound pairs.
         data_values = self.critic.values(batch.observations, batch.actions)
