@@ -113,8 +113,8 @@ def test_seeding_makes_runs_identical(pendulum_data, pendulum_env, prefetch: boo
 @pytest.mark.parametrize(
     "kwargs",
     [
-        {},  # the defaults: the sampled lower bound, policy_delay 2
-        {"policy_delay": 3, "dff_lower_bound_freq": 2, "skip_dominated_next_queries": True},
+        {},  # the defaults: the sampled lower bound on every second batch, policy_delay 2
+        {"policy_delay": 3, "dff_lower_bound_freq": 1, "skip_dominated_next_queries": True},
         {"lambda_init": 0.0, "policy_kwargs": {"net_arch": [32, 32], "n_feasibility": 0}},  # the PRDC ablation
     ],
 )
