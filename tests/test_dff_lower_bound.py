@@ -220,11 +220,15 @@ def test_perturbed_lower_bound_states_get_exact_costs(pendulum_data, pendulum_en
 
 
 @pytest.mark.parametrize("prefetch", [False, True])
-def test_leaving_out_dominated_lower_bound_searches_trains_the_same_networks(pendulum_data, pendulum_env, prefetch):
+@pytest.mark.parametrize("lower_bound_freq", [1, 2])
+def test_leaving_out_dominated_lower_bound_searches_trains_the_same_networks(
+    pendulum_data, pendulum_env, prefetch, lower_bound_freq
+):
     """Pairs whose DFF members all dominate their cost bound h(U) are not searched, and are searched late when the
     step's own DFF no longer dominates: the loss term is zero either way, so training is bit-identical. A draw
     that claims every pair dominated (floor +inf) sends every uncertified pair to the late search: still the same."""
     kwargs = {**SMALL, "prefetch": prefetch, "dff_lower_bound_noise": 1.0, "dff_lower_bound_state_noise": 1.0}
+    kwargs["dff_lower_bound_freq"] = lower_bound_freq
     from conftest import train_dominance_variants
 
     def make_model(skip):
@@ -232,9 +236,11 @@ def test_leaving_out_dominated_lower_bound_searches_trains_the_same_networks(pen
 
     models = train_dominance_variants(make_model, 300)
     natural, late = models["skipped"].nn_timing, models["all late"].nn_timing
-    # One batch in dff_lower_bound_freq carries the pairs (one more when prefetching: the queued one).
-    assert natural["extra_queries"] >= 300 // models["skipped"].dff_lower_bound_freq * 64
-    assert natural["extra_skipped"] > 20 and models["searched"].nn_timing["extra_skipped"] == 0  # exercised
+    # One batch in dff_lower_bound_freq carries the pairs (one more when prefetching: the queued one), so at 2 about
+    # half as many are skipped (48 measured).
+    assert natural["extra_queries"] >= 300 // lower_bound_freq * 64
+    min_skipped = 100 if lower_bound_freq == 1 else 20
+    assert natural["extra_skipped"] > min_skipped and models["searched"].nn_timing["extra_skipped"] == 0  # exercised
     assert late["extra_skipped"] > natural["extra_skipped"] and late["extra_searched_late"] > 1000
     from conftest import assert_same_training
 
