@@ -277,8 +277,9 @@ def test_a_lower_bound_every_second_step_weighs_it_twice(pendulum_data, pendulum
     model = DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_freq=2, **{**kwargs, "prefetch": True})
     model.learn(6)
     assert seen == [1.0, 0.0, 1.0, 0.0, 1.0, 0.0]
-    with pytest.raises(ValueError, match="dff_lower_bound_freq"):
-        DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_freq=0)
+    for bad in (0, 1.5):
+        with pytest.raises(ValueError, match="dff_lower_bound_freq must be a whole number >= 1"):
+            DCRL_DFG("MlpPolicy", pendulum_env, dataset=pendulum_data, dff_lower_bound_freq=bad)
     # Without sampled pairs the bound sits at pi(s) on every batch, at its own coefficient, whatever the value.
     seen.clear()
     unsampled = {**kwargs, "dff_lower_bound_noise": 0.0, "dff_lower_bound_state_noise": 0.0}

@@ -205,8 +205,8 @@ class DCRL_DFG(DFFActorCritic):
                 f"cost_action_weight must be >= 0 and lambda_dual 'dff' or 'ood_rate', got {cost_action_weight}, "
                 f"{lambda_dual!r}."
             )
-        if dff_lower_bound_freq < 1:
-            raise ValueError(f"dff_lower_bound_freq must be >= 1, got {dff_lower_bound_freq}.")
+        if dff_lower_bound_freq < 1 or dff_lower_bound_freq != int(dff_lower_bound_freq):
+            raise ValueError(f"dff_lower_bound_freq must be a whole number >= 1, got {dff_lower_bound_freq}.")
         if not 0.0 <= dff_hinge_margin <= 1.0 or (dff_hinge_margin > 0.0 and not dff_hinge):
             raise ValueError(f"dff_hinge_margin must be in [0, 1], and 0 unless dff_hinge=True, got {dff_hinge_margin}.")
         if dff_hinge_margin > 0.0 and kwargs.get("cost_kind", "value") != "value":
